@@ -1,0 +1,264 @@
+"""Typed, frozen model configuration, built from the plain dicts that `configs/*.py` hold.
+
+The ml_collections configs stay plain so the command line can override any field; the model only ever
+sees these validated dataclasses, so a typo or a bad value fails here, before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+HALF_MEAN = (0.5, 0.5, 0.5)
+HALF_STD = (0.5, 0.5, 0.5)
+
+PROJECTOR_KINDS = ("linear", "gelu-mlp", "fused-gelu-mlp")
+BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
+
+
+class ConfigError(ValueError):
+    """A configuration value a user wrote is wrong; the message names it and what was expected."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTConfig:
+    width: int
+    depth: int
+    heads: int
+    mlp_dim: int
+    patch_size: int = 14
+    image_size: int = 224
+    class_token: bool = False
+    num_registers: int = 0
+    layer_scale: float | None = None  # initial LayerScale value; None disables LayerScale
+    gelu_approximate: bool = False  # True: tanh-GELU (SigLIP); False: exact erf GELU (DINOv2)
+    attention_pool: bool = False  # SigLIP's MAP head; kept so published weights round-trip
+    norm_eps: float = 1e-6
+    pixel_mean: tuple[float, float, float] = IMAGENET_MEAN
+    pixel_std: tuple[float, float, float] = IMAGENET_STD
+    feature_block: int = -2  # which block's output is the feature: -2 = the second-to-last
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def num_prefix_tokens(self) -> int:
+        return int(self.class_token) + self.num_registers
+
+    def validate(self, name: str) -> None:
+        _positive(name, width=self.width, depth=self.depth, heads=self.heads, mlp_dim=self.mlp_dim,
+                  patch_size=self.patch_size, image_size=self.image_size)
+        if self.width % self.heads:
+            raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
+        if self.image_size % self.patch_size:
+            raise ConfigError(f"{name}.image_size={self.image_size} must be a multiple of "
+                              f"{name}.patch_size={self.patch_size}.")
+        if not -self.depth <= self.feature_block < self.depth:
+            raise ConfigError(f"{name}.feature_block={self.feature_block} must index one of the "
+                              f"{self.depth} blocks.")
+
+
+@dataclasses.dataclass(frozen=True)
+class LLMConfig:
+    vocab_size: int
+    width: int
+    depth: int
+    heads: int
+    kv_heads: int
+    mlp_dim: int
+    rope_theta: float = 10_000.0
+    norm_eps: float = 1e-5
+    qkv_bias: bool = False
+    tie_embeddings: bool = False
+    family: str = "llama"  # "llama" or "qwen2": only the prompt format and importers look at it
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.heads
+
+    def validate(self, name: str) -> None:
+        _positive(name, vocab_size=self.vocab_size, width=self.width, depth=self.depth, heads=self.heads,
+                  kv_heads=self.kv_heads, mlp_dim=self.mlp_dim)
+        if self.width % self.heads:
+            raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
+        if self.heads % self.kv_heads:
+            raise ConfigError(f"{name}.heads={self.heads} must be a multiple of {name}.kv_heads={self.kv_heads} "
+                              "(grouped-query attention).")
+        if self.head_dim % 2:
+            raise ConfigError(f"{name}: RoPE needs an even head dimension, got {self.head_dim}.")
+        if self.family not in ("llama", "qwen2"):
+            raise ConfigError(f"{name}.family={self.family!r}; expected 'llama' or 'qwen2'.")
+
+
+DIT_SIZES = {  # width, depth, heads
+    "S": (384, 12, 6),
+    "B": (768, 12, 12),
+    "L": (1024, 24, 16),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class DecoderConfig:
+    size: str = "B"  # DiT-S/B/L; any of width/depth/heads given explicitly overrides the size's value
+    width: int | None = None
+    depth: int | None = None
+    heads: int | None = None
+    mlp_ratio: float = 4.0
+    action_dim: int = 7
+    chunk_length: int = 16  # K future actions predicted per step
+    num_div_chunks: int | None = 6  # DIV splits the current feature into this many tokens; None = M - 1
+    norm_eps: float = 1e-6
+
+    def __post_init__(self):
+        if self.size not in DIT_SIZES:
+            raise ConfigError(f"model.decoder.size={self.size!r}; expected one of {sorted(DIT_SIZES)}.")
+        for key, value in zip(("width", "depth", "heads"), DIT_SIZES[self.size]):
+            if getattr(self, key) is None:
+                object.__setattr__(self, key, value)
+
+    def validate(self, name: str) -> None:
+        _positive(name, width=self.width, depth=self.depth, heads=self.heads, action_dim=self.action_dim,
+                  chunk_length=self.chunk_length)
+        if self.width % self.heads:
+            raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
+        if self.num_div_chunks is not None and self.num_div_chunks < 1:
+            raise ConfigError(f"{name}.num_div_chunks={self.num_div_chunks} must be >= 1 or None.")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffusionConfig:
+    train_steps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    repeated_steps: int = 4  # independent (noise, timestep) draws per sample in one training step
+    sample_steps: int = 10  # DDIM steps after respacing
+    guidance_scale: float = 1.5
+    cfg_dropout: float = 0.1  # probability a sample's whole condition becomes the learned uncondition
+    ddim_eta: float = 0.0
+
+    def validate(self, name: str) -> None:
+        _positive(name, train_steps=self.train_steps, repeated_steps=self.repeated_steps,
+                  sample_steps=self.sample_steps)
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise ConfigError(f"{name}.beta_schedule={self.beta_schedule!r}; expected one of {BETA_SCHEDULES}.")
+        if self.sample_steps > self.train_steps:
+            raise ConfigError(f"{name}.sample_steps={self.sample_steps} exceeds "
+                              f"{name}.train_steps={self.train_steps}.")
+        if not 0.0 <= self.cfg_dropout < 1.0:
+            raise ConfigError(f"{name}.cfg_dropout={self.cfg_dropout} must lie in [0, 1).")
+
+
+@dataclasses.dataclass(frozen=True)
+class CronusConfig:
+    siglip: ViTConfig
+    dino: ViTConfig
+    llm: LLMConfig
+    decoder: DecoderConfig = DecoderConfig()
+    diffusion: DiffusionConfig = DiffusionConfig()
+    projector: str = "fused-gelu-mlp"
+    num_past_frames: int = 3  # M - 1
+    action_bins: int = 256
+    action_vocab_end: int | None = None  # action ids end here (the tokenizer's vocab size); None = llm vocab
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_past_frames + 1
+
+    @property
+    def vision_width(self) -> int:
+        return self.siglip.width + self.dino.width
+
+    @property
+    def num_div_chunks(self) -> int:
+        n = self.decoder.num_div_chunks
+        return max(self.num_past_frames, 1) if n is None else n
+
+    @property
+    def num_condition_tokens(self) -> int:
+        return self.num_past_frames + self.num_div_chunks
+
+    @property
+    def action_token_end(self) -> int:
+        return self.llm.vocab_size if self.action_vocab_end is None else self.action_vocab_end
+
+    def validate(self) -> "CronusConfig":
+        self.siglip.validate("model.siglip")
+        self.dino.validate("model.dino")
+        self.llm.validate("model.llm")
+        self.decoder.validate("model.decoder")
+        self.diffusion.validate("model.diffusion")
+        if self.siglip.num_patches != self.dino.num_patches:
+            raise ConfigError("model.siglip and model.dino must produce the same number of patches, got "
+                              f"{self.siglip.num_patches} and {self.dino.num_patches}.")
+        if self.siglip.image_size != self.dino.image_size:
+            raise ConfigError("model.siglip.image_size and model.dino.image_size must match.")
+        if self.projector not in PROJECTOR_KINDS:
+            raise ConfigError(f"model.projector={self.projector!r}; expected one of {PROJECTOR_KINDS}.")
+        if self.num_past_frames < 0:
+            raise ConfigError(f"model.num_past_frames={self.num_past_frames} must be >= 0.")
+        if self.llm.width < self.num_div_chunks:
+            raise ConfigError(f"model.llm.width={self.llm.width} is smaller than the "
+                              f"{self.num_div_chunks} DIV chunks.")
+        end = self.action_token_end
+        if not self.action_bins <= end <= self.llm.vocab_size:
+            raise ConfigError(f"model.action_vocab_end={end} must lie in [{self.action_bins}, "
+                              f"{self.llm.vocab_size}] so the {self.action_bins} action ids are real vocabulary ids.")
+        return self
+
+    @property
+    def image_size(self) -> int:
+        return self.siglip.image_size
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "CronusConfig":
+        d = _plain(d)
+        fields = {f.name for f in dataclasses.fields(cls)}
+        _reject_unknown("model", d, fields)
+        for key in ("siglip", "dino", "llm"):
+            if key not in d:
+                raise ConfigError(f"model.{key} is missing; expected a dict of its settings.")
+        kwargs = dict(d)
+        kwargs["siglip"] = _build(ViTConfig, d["siglip"], "model.siglip")
+        kwargs["dino"] = _build(ViTConfig, d["dino"], "model.dino")
+        kwargs["llm"] = _build(LLMConfig, d["llm"], "model.llm")
+        kwargs["decoder"] = _build(DecoderConfig, d.get("decoder", {}), "model.decoder")
+        kwargs["diffusion"] = _build(DiffusionConfig, d.get("diffusion", {}), "model.diffusion")
+        return cls(**kwargs).validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _plain(d: Any) -> Any:
+    """ConfigDict / FrozenConfigDict / Mapping -> nested plain dicts; tuples stay tuples."""
+    if hasattr(d, "to_dict"):
+        d = d.to_dict()
+    if isinstance(d, Mapping):
+        return {k: _plain(v) for k, v in d.items()}
+    if isinstance(d, list):
+        return tuple(d)
+    return d
+
+
+def _reject_unknown(name: str, d: Mapping[str, Any], fields: set[str]) -> None:
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ConfigError(f"{name} has unknown keys {unknown}; expected only {sorted(fields)}.")
+
+
+def _build(cls, d: Any, name: str):
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{name} must be a dict of settings, got {type(d).__name__}.")
+    _reject_unknown(name, d, {f.name for f in dataclasses.fields(cls)})
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    except TypeError as e:  # a required field is missing
+        raise ConfigError(f"{name}: {e}") from None
+
+
+def _positive(name: str, **values: int) -> None:
+    for key, value in values.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"{name}.{key}={value!r} must be a positive integer.")

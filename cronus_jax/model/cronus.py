@@ -1,0 +1,287 @@
+"""The multi-frame CronusVLA model: module, losses, sampling and the inference FIFO, all pure functions.
+
+Training (stage 2): the current frame's feature trains the backbone; the M - 1 past frames go through
+the backbone with stop-gradient *parameters* as well as outputs, so no backward pass is built for them
+(the paper's multi-frame regularisation, and its compute saving).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cronus_jax.actions import ActionTokenizer
+from cronus_jax.model import diffusion
+from cronus_jax.model.backbone import Backbone
+from cronus_jax.model.config import CronusConfig
+from cronus_jax.model.dit import DiT
+from cronus_jax.model.layers import Dtype
+from cronus_jax.model.modulator import Modulator
+
+Params = Any
+DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the parameter tree
+
+
+class CronusVLA(nn.Module):
+    config: CronusConfig
+    dtype: Dtype = jnp.float32
+    remat: bool = False
+
+    def setup(self):
+        c = self.config
+        self.backbone = Backbone(c, self.dtype, self.remat, name="backbone")
+        self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
+        self.dit = DiT(c.decoder, self.dtype, self.remat, name="dit")
+        self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
+
+    def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
+        """One frame per row: (N, H, W, 3), (N, T) -> learnable features (N, D)."""
+        return self.backbone(pixels, token_ids, text_mask)
+
+    def text_logits(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
+        return self.backbone.text_logits(pixels, token_ids, text_mask)
+
+    def predict_noise(self, noisy_actions: jax.Array, t: jax.Array, feature_chunk: jax.Array,
+                      unconditional: jax.Array) -> jax.Array:
+        """noisy (B, K, A), t (B,), feature chunk (B, M, D), unconditional (B,) bool -> eps (B, K, A)."""
+        uncond = jnp.broadcast_to(self.uncondition.astype(feature_chunk.dtype), feature_chunk.shape)
+        chunk = jnp.where(unconditional[:, None, None], uncond, feature_chunk)
+        return self.dit(noisy_actions, t, self.modulator(chunk))
+
+    def __call__(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
+        """Touches every parameter once; used only to build the parameter tree."""
+        logits = self.text_logits(pixels, token_ids, text_mask)
+        feature = self.features(pixels, token_ids, text_mask)
+        chunk = jnp.repeat(feature[:, None], self.config.num_frames, axis=1)
+        n = pixels.shape[0]
+        k, a = self.config.decoder.chunk_length, self.config.decoder.action_dim
+        eps = self.predict_noise(jnp.zeros((n, k, a)), jnp.zeros((n,), jnp.int32), chunk, jnp.zeros((n,), bool))
+        return logits, eps
+
+
+# ----------------------------------------------------------------------------------------------------
+# Parameters
+
+
+def _dummy_inputs(config: CronusConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    s = config.image_size
+    return (jnp.zeros((1, s, s, 3), jnp.float32), jnp.zeros((1, DUMMY_TEXT_LENGTH), jnp.int32),
+            jnp.ones((1, DUMMY_TEXT_LENGTH), bool))
+
+
+def init_params(model: CronusVLA, rng: jax.Array) -> Params:
+    return model.init(rng, *_dummy_inputs(model.config))
+
+
+def abstract_params(model: CronusVLA) -> Params:
+    """The parameter tree as ShapeDtypeStructs, with nothing allocated."""
+    return jax.eval_shape(lambda r: init_params(model, r), jax.random.key(0))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Input validation (the boundary a user's arrays cross)
+
+
+def check_frames(images: jax.Array, config: CronusConfig, frames: int | None) -> None:
+    """Raise a one-sentence ValueError unless images are (B, frames, S, S, 3) (or (B, S, S, 3) if None)."""
+    s = config.image_size
+    expected = ("B", frames, s, s, 3) if frames is not None else ("B", s, s, 3)
+    shape = tuple(images.shape)
+    if len(shape) != len(expected):
+        raise ValueError(f"images have shape {shape}; expected {expected} (RGB at {s}x{s}).")
+    if frames is not None and shape[1] != frames:
+        raise ValueError(f"images carry {shape[1]} frames but the model takes {frames} "
+                         f"(num_past_frames={config.num_past_frames} plus the current one).")
+    if shape[-3:] != (s, s, 3):
+        raise ValueError(f"images have shape {shape}; expected {expected}: resize to {s}x{s} RGB first.")
+
+
+def to_unit_pixels(images: jax.Array) -> jax.Array:
+    """uint8 [0, 255] or float [0, 1] -> float32 [0, 1]."""
+    if images.dtype == jnp.uint8:
+        return images.astype(jnp.float32) / 255.0
+    return images.astype(jnp.float32)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Stage 2: multi-frame diffusion loss
+
+
+class PostTrainBatch(NamedTuple):
+    images: jax.Array  # (B, M, S, S, 3), uint8 or float in [0, 1]; oldest first, current last
+    token_ids: jax.Array  # (B, T) right-padded prompt + cognition suffix
+    text_mask: jax.Array  # (B, T) bool
+    actions: jax.Array  # (B, K, A) normalised future actions
+
+
+def frame_features(model: CronusVLA, params: Params, images: jax.Array, token_ids: jax.Array,
+                   text_mask: jax.Array) -> jax.Array:
+    """(B, M, S, S, 3) -> feature chunk (B, M, D); the past M - 1 features carry no gradient at all."""
+    b, m = images.shape[:2]
+    pixels = to_unit_pixels(images)
+    current = model.apply(params, pixels[:, -1], token_ids, text_mask, method=CronusVLA.features)
+    if m == 1:
+        return current[:, None]
+    frozen = jax.lax.stop_gradient(params)
+    rep = lambda x: jnp.repeat(x, m - 1, axis=0)  # noqa: E731 - rows b*(m-1) .. follow sample order
+    past = model.apply(frozen, pixels[:, :-1].reshape((b * (m - 1),) + pixels.shape[2:]), rep(token_ids),
+                       rep(text_mask), method=CronusVLA.features)
+    past = jax.lax.stop_gradient(past.reshape(b, m - 1, -1))
+    return jnp.concatenate([past, current[:, None].astype(past.dtype)], axis=1)
+
+
+def diffusion_loss(model: CronusVLA, params: Params, feature_chunk: jax.Array, actions: jax.Array,
+                   rng: jax.Array) -> jax.Array:
+    """Epsilon-MSE over `repeated_steps` independent (noise, timestep, guidance-drop) draws per sample."""
+    c = model.config.diffusion
+    schedule = diffusion.make_schedule(c.beta_schedule, c.train_steps)
+    r = c.repeated_steps
+    chunk = jnp.repeat(feature_chunk, r, axis=0)
+    x0 = jnp.repeat(actions.astype(jnp.float32), r, axis=0)
+    k_noise, k_t, k_drop = jax.random.split(rng, 3)
+    noise = jax.random.normal(k_noise, x0.shape, jnp.float32)
+    t = jax.random.randint(k_t, (x0.shape[0],), 0, c.train_steps)
+    drop = jax.random.bernoulli(k_drop, c.cfg_dropout, (x0.shape[0],))
+    x_t = diffusion.q_sample(schedule, x0, t, noise)
+    eps = model.apply(params, x_t, t, chunk, drop, method=CronusVLA.predict_noise)
+    return jnp.mean(jnp.square(eps - noise))
+
+
+def post_train_loss(model: CronusVLA, params: Params, batch: PostTrainBatch, rng: jax.Array
+                    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+    check_frames(batch.images, model.config, model.config.num_frames)
+    chunk = frame_features(model, params, batch.images, batch.token_ids, batch.text_mask)
+    loss = diffusion_loss(model, params, chunk, batch.actions, rng)
+    return loss, {"loss": loss}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Stage 1: discrete action tokens
+
+
+class PretrainBatch(NamedTuple):
+    images: jax.Array  # (B, S, S, 3)
+    token_ids: jax.Array  # (B, T) prompt followed by the action tokens (then padding)
+    text_mask: jax.Array  # (B, T) bool
+    target_mask: jax.Array  # (B, T) bool: True where token_ids holds a token to predict
+
+
+def action_tokenizer(config: CronusConfig) -> ActionTokenizer:
+    return ActionTokenizer(config.action_token_end, config.action_bins)
+
+
+def append_actions(prompt_ids: jax.Array, prompt_mask: jax.Array, actions: jax.Array,
+                   tokenizer: ActionTokenizer, pad_id: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Write each row's action tokens right after its last prompt token -> (ids, mask, target_mask)."""
+    n, t = prompt_ids.shape
+    a = actions.shape[-1]
+    tokens = tokenizer.encode(actions)
+    ids = jnp.concatenate([prompt_ids, jnp.full((n, a), pad_id, prompt_ids.dtype)], axis=1)
+    mask = jnp.concatenate([prompt_mask.astype(bool), jnp.zeros((n, a), bool)], axis=1)
+    cols = jnp.sum(prompt_mask, axis=1).astype(jnp.int32)[:, None] + jnp.arange(a)
+    rows = jnp.arange(n)[:, None]
+    ids = ids.at[rows, cols].set(tokens.astype(ids.dtype))
+    mask = mask.at[rows, cols].set(True)
+    target = jnp.zeros_like(mask).at[rows, cols].set(True)
+    return ids, mask, target
+
+
+def pretrain_loss(model: CronusVLA, params: Params, batch: PretrainBatch
+                  ) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Next-token cross-entropy on the action tokens only, with token accuracy and decoded-action L1."""
+    check_frames(batch.images, model.config, None)
+    logits = model.apply(params, to_unit_pixels(batch.images), batch.token_ids, batch.text_mask,
+                         method=CronusVLA.text_logits)
+    logits, targets = logits[:, :-1], batch.token_ids[:, 1:]
+    weight = batch.target_mask[:, 1:].astype(jnp.float32)
+    count = jnp.maximum(weight.sum(), 1.0)
+    log_probs = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    nll = -jnp.take_along_axis(log_probs, targets[..., None], axis=-1)[..., 0]
+    loss = jnp.sum(nll * weight) / count
+    predicted = jnp.argmax(logits, axis=-1)
+    tok = action_tokenizer(model.config)
+    accuracy = jnp.sum((predicted == targets) * weight) / count
+    l1 = jnp.sum(jnp.abs(tok.decode(predicted) - tok.decode(targets)) * weight) / count
+    return loss, {"loss": loss, "token_accuracy": accuracy, "action_l1": l1}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sampling and the inference step
+
+
+def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, rng: jax.Array, *,
+                   sample_steps: int | None = None, guidance_scale: float | None = None) -> jax.Array:
+    """DDIM with classifier-free guidance: feature chunk (B, M, D) -> normalised actions (B, K, A).
+
+    The conditional and unconditional predictions share one batched DiT call.
+    """
+    c = model.config
+    steps = c.diffusion.sample_steps if sample_steps is None else sample_steps
+    scale = c.diffusion.guidance_scale if guidance_scale is None else guidance_scale
+    schedule = diffusion.make_schedule(c.diffusion.beta_schedule, c.diffusion.train_steps, steps)
+    b = feature_chunk.shape[0]
+    chunk2 = jnp.concatenate([feature_chunk, feature_chunk], axis=0)
+    uncond = jnp.concatenate([jnp.zeros((b,), bool), jnp.ones((b,), bool)])
+
+    def eps_fn(x: jax.Array, t: jax.Array) -> jax.Array:
+        eps = model.apply(params, jnp.concatenate([x, x]), jnp.concatenate([t, t]), chunk2, uncond,
+                          method=CronusVLA.predict_noise)
+        return diffusion.guided(eps[:b], eps[b:], scale)
+
+    k_init, k_eta = jax.random.split(rng)
+    noise = jax.random.normal(k_init, (b, c.decoder.chunk_length, c.decoder.action_dim), jnp.float32)
+    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, k_eta)
+
+
+class FeatureFifo(NamedTuple):
+    """The last M - 1 features per episode, newest at the end; `count` of them are real."""
+
+    history: jax.Array  # (B, M - 1, D)
+    count: jax.Array  # (B,) int32
+
+
+def fifo_init(batch: int, config: CronusConfig, dtype=jnp.float32) -> FeatureFifo:
+    return FeatureFifo(jnp.zeros((batch, config.num_past_frames, config.llm.width), dtype),
+                       jnp.zeros((batch,), jnp.int32))
+
+
+def fifo_reset(fifo: FeatureFifo, done: jax.Array) -> FeatureFifo:
+    """Forget the history of rows where `done` (episode reset or a new instruction)."""
+    return fifo._replace(count=jnp.where(done, 0, fifo.count))
+
+
+def fifo_chunk(fifo: FeatureFifo, current: jax.Array) -> jax.Array:
+    """(B, M, D) chunk for the decoder: missing past slots are front-padded with the oldest stored
+    feature, or with the current one when nothing is stored yet."""
+    p = fifo.history.shape[1]
+    if p == 0:
+        return current[:, None]
+    slot = jnp.arange(p)
+    first_real = p - fifo.count  # (B,)
+    oldest_index = jnp.minimum(first_real, p - 1)
+    oldest = jnp.take_along_axis(fifo.history, oldest_index[:, None, None], axis=1)[:, 0]
+    oldest = jnp.where((fifo.count > 0)[:, None], oldest, current)
+    past = jnp.where((slot[None] >= first_real[:, None])[..., None], fifo.history, oldest[:, None])
+    return jnp.concatenate([past, current[:, None].astype(past.dtype)], axis=1)
+
+
+def fifo_push(fifo: FeatureFifo, current: jax.Array) -> FeatureFifo:
+    p = fifo.history.shape[1]
+    if p == 0:
+        return fifo
+    history = jnp.concatenate([fifo.history[:, 1:], current[:, None].astype(fifo.history.dtype)], axis=1)
+    return FeatureFifo(history, jnp.minimum(fifo.count + 1, p))
+
+
+def policy_step(model: CronusVLA, params: Params, fifo: FeatureFifo, images: jax.Array, token_ids: jax.Array,
+                text_mask: jax.Array, rng: jax.Array, **sample_kwargs) -> tuple[jax.Array, FeatureFifo]:
+    """One control step: a backbone pass on the current frame only, past features from the FIFO, DDIM +
+    guidance -> (normalised action chunk (B, K, A), updated FIFO)."""
+    check_frames(images, model.config, None)
+    current = model.apply(params, to_unit_pixels(images), token_ids, text_mask, method=CronusVLA.features)
+    chunk = fifo_chunk(fifo, current)
+    actions = sample_actions(model, params, chunk, rng, **sample_kwargs)
+    return actions, fifo_push(fifo, current)

@@ -1,0 +1,127 @@
+"""Gaussian diffusion over action chunks: schedules, q_sample, DDPM and DDIM sampling, guidance.
+
+Pure functions over a `Schedule` pytree. The noise predictor is any `eps_fn(x_t, t) -> eps` where `t`
+is the *original* timestep index (0..train_steps-1), also after DDIM respacing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+EpsFn = Callable[[jax.Array, jax.Array], jax.Array]
+
+
+class Schedule(NamedTuple):
+    betas: jax.Array  # (S,)
+    alphas_cumprod: jax.Array  # (S,)
+    timesteps: jax.Array  # (S,) the original index of each step (identity before respacing)
+
+
+def beta_schedule(name: str, steps: int) -> np.ndarray:
+    """float64 betas. `squaredcos_cap_v2`: the cosine schedule of Nichol & Dhariwal, capped at 0.999."""
+    if name == "squaredcos_cap_v2":
+        def alpha_bar(s: float) -> float:
+            return math.cos((s + 0.008) / 1.008 * math.pi / 2) ** 2
+
+        return np.array([min(1 - alpha_bar((i + 1) / steps) / alpha_bar(i / steps), 0.999)
+                         for i in range(steps)], np.float64)
+    if name == "linear":
+        scale = 1000 / steps
+        return np.linspace(scale * 1e-4, scale * 0.02, steps, dtype=np.float64)
+    raise ValueError(f"beta schedule {name!r}; expected 'squaredcos_cap_v2' or 'linear'.")
+
+
+def make_schedule(name: str = "squaredcos_cap_v2", steps: int = 100, sample_steps: int | None = None
+                  ) -> Schedule:
+    """The training schedule, or with `sample_steps` its DDIM respacing: the kept steps' alphas_cumprod
+    are unchanged and their betas recomputed from them. Built in float64 on the host."""
+    acp = np.cumprod(1.0 - beta_schedule(name, steps))
+    timesteps = np.arange(steps)
+    if sample_steps is not None:
+        timesteps = respaced_timesteps(steps, sample_steps)
+        acp = acp[timesteps]
+    betas = 1.0 - acp / np.concatenate([[1.0], acp[:-1]])
+    return Schedule(jnp.asarray(betas, jnp.float32), jnp.asarray(acp, jnp.float32),
+                    jnp.asarray(timesteps, jnp.int32))
+
+
+def respaced_timesteps(train_steps: int, sample_steps: int) -> np.ndarray:
+    """The `ddimN` spacing: the smallest integer stride whose range(0, T, stride) has N entries."""
+    for stride in range(1, train_steps + 1):
+        if len(range(0, train_steps, stride)) == sample_steps:
+            return np.arange(0, train_steps, stride)
+    raise ValueError(f"cannot space {train_steps} diffusion steps into exactly {sample_steps} DDIM steps "
+                     "with an integer stride.")
+
+
+def _per_sample(values: jax.Array, index: jax.Array, like: jax.Array) -> jax.Array:
+    return values[index].reshape((-1,) + (1,) * (like.ndim - 1))
+
+
+def q_sample(schedule: Schedule, x0: jax.Array, t: jax.Array, noise: jax.Array) -> jax.Array:
+    """x_t = sqrt(acp_t) x0 + sqrt(1 - acp_t) noise, with t (B,) indices into the schedule."""
+    acp = _per_sample(schedule.alphas_cumprod, t, x0)
+    return jnp.sqrt(acp) * x0 + jnp.sqrt(1.0 - acp) * noise
+
+
+def predict_x0(schedule: Schedule, x_t: jax.Array, i: jax.Array, eps: jax.Array) -> jax.Array:
+    acp = _per_sample(schedule.alphas_cumprod, i, x_t)
+    return (x_t - jnp.sqrt(1.0 - acp) * eps) / jnp.sqrt(acp)
+
+
+def guided(eps_cond: jax.Array, eps_uncond: jax.Array, scale: float) -> jax.Array:
+    """Classifier-free guidance over the whole chunk: eps_u + s (eps_c - eps_u)."""
+    return eps_uncond + scale * (eps_cond - eps_uncond)
+
+
+def ddim_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, eta: float = 0.0,
+                rng: jax.Array | None = None) -> jax.Array:
+    """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`). No clipping."""
+    steps = int(schedule.betas.shape[0])
+    if eta > 0 and rng is None:
+        raise ValueError("ddim_sample with eta > 0 needs an rng key.")
+    rng = jax.random.key(0) if rng is None else rng
+    b = noise.shape[0]
+
+    def body(x, i):
+        idx = jnp.full((b,), i, jnp.int32)
+        eps = eps_fn(x, schedule.timesteps[idx])
+        x0 = predict_x0(schedule, x, idx, eps)
+        acp = schedule.alphas_cumprod[i]
+        acp_prev = jnp.where(i > 0, schedule.alphas_cumprod[jnp.maximum(i - 1, 0)], 1.0)
+        sigma = eta * jnp.sqrt((1 - acp_prev) / (1 - acp)) * jnp.sqrt(1 - acp / acp_prev)
+        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
+        x = jnp.sqrt(acp_prev) * x0 + jnp.sqrt(1 - acp_prev - sigma**2) * eps + sigma * fresh
+        return x, None
+
+    x, _ = jax.lax.scan(body, noise, jnp.arange(steps - 1, -1, -1))
+    return x
+
+
+def ddpm_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array) -> jax.Array:
+    """Ancestral sampling with the fixed small (posterior) variance."""
+    steps = int(schedule.betas.shape[0])
+    b = noise.shape[0]
+    acp = schedule.alphas_cumprod
+    acp_prev = jnp.concatenate([jnp.ones((1,)), acp[:-1]])
+    posterior_var = schedule.betas * (1 - acp_prev) / (1 - acp)
+    # log-variance clipped at step 0 (whose variance is 0), as in improved diffusion
+    log_var = jnp.log(jnp.concatenate([posterior_var[1:2], posterior_var[1:]]))
+    coef_x0 = schedule.betas * jnp.sqrt(acp_prev) / (1 - acp)
+    coef_xt = (1 - acp_prev) * jnp.sqrt(1 - schedule.betas) / (1 - acp)
+
+    def body(x, i):
+        idx = jnp.full((b,), i, jnp.int32)
+        x0 = predict_x0(schedule, x, idx, eps_fn(x, schedule.timesteps[idx]))
+        mean = coef_x0[i] * x0 + coef_xt[i] * x
+        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
+        x = mean + jnp.where(i > 0, jnp.exp(0.5 * log_var[i]), 0.0) * fresh
+        return x, None
+
+    x, _ = jax.lax.scan(body, noise, jnp.arange(steps - 1, -1, -1))
+    return x

@@ -1,0 +1,77 @@
+"""Cross-attention DiT: denoises a K x action_dim chunk conditioned on the modulated features.
+
+Sequence: [timestep embedding, K embedded noisy actions] + learnable positions. Each block: pre-LN
+self-attention, pre-LN cross-attention (keys/values from the condition tokens), pre-LN tanh-GELU MLP,
+residual around each; LayerNorms have no affine, eps 1e-6. The final Linear is zero-initialised, so an
+untrained decoder predicts zero noise.
+"""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cronus_jax.model.config import DecoderConfig
+from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init
+
+def timestep_sinusoid(t: jax.Array, dim: int = 256, max_period: float = 10_000.0) -> jax.Array:
+    """(B,) timesteps -> (B, dim) [cos | sin] features, DiT's convention."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = t.astype(jnp.float32)[:, None] * freqs[None]
+    return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+
+
+class TimestepEmbedder(nn.Module):
+    width: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, t: jax.Array) -> jax.Array:
+        x = timestep_sinusoid(t).astype(self.dtype)
+        x = nn.silu(nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="fc1")(x))
+        return nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="fc2")(x)
+
+
+class DiTBlock(nn.Module):
+    config: DecoderConfig
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
+        c = self.config
+
+        def norm(name: str) -> nn.LayerNorm:
+            return nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name=name)
+
+        x = x + MultiHeadAttention(c.heads, self.dtype, name="self_attn")(norm("norm1")(x))
+        x = x + MultiHeadAttention(c.heads, self.dtype, name="cross_attn")(norm("norm2")(x), context)
+        hidden = int(c.width * c.mlp_ratio)
+        return x + Mlp(hidden, True, self.dtype, name="mlp")(norm("norm3")(x))
+
+
+class DiT(nn.Module):
+    config: DecoderConfig
+    dtype: Dtype = jnp.float32
+    remat: bool = False
+
+    @nn.compact
+    def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array) -> jax.Array:
+        """noisy_actions (B, K, A), t (B,) int, context (B, C, width) -> predicted noise (B, K, A)."""
+        c = self.config
+        actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
+            noisy_actions.astype(self.dtype))
+        step = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
+        x = jnp.concatenate([step[:, None], actions], axis=1)
+        pos = self.param("pos_embed", dense_init, (x.shape[1], c.width))
+        x = x + pos.astype(x.dtype)
+        block = nn.remat(DiTBlock) if self.remat else DiTBlock
+        context = context.astype(self.dtype)
+        for i in range(c.depth):
+            x = block(c, self.dtype, name=f"blocks_{i}")(x, context)
+        x = nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name="final_norm")(x)
+        out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
+        return out[:, 1:].astype(jnp.float32)

@@ -1,0 +1,68 @@
+"""Building blocks shared by the ViTs, the LLM and the DiT."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+dense_init = nn.initializers.truncated_normal(stddev=0.02)
+
+
+def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | None = None,
+              is_causal: bool = False) -> jax.Array:
+    """Scaled dot-product attention on (B, T, heads, head_dim) arrays; K/V may have fewer heads (GQA).
+
+    `jax.nn.dot_product_attention` picks the fused cuDNN kernel on GPU where it applies and XLA's
+    otherwise; the softmax runs in float32 whatever the input dtype.
+    """
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal)
+
+
+class Mlp(nn.Module):
+    """Linear -> GELU -> Linear, the MLP of every ViT and DiT block."""
+
+    hidden: int
+    approximate_gelu: bool
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        out = x.shape[-1]
+        x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=dense_init, name="fc1")(x)
+        x = nn.gelu(x, approximate=self.approximate_gelu)
+        return nn.Dense(out, dtype=self.dtype, kernel_init=dense_init, name="fc2")(x)
+
+
+class MultiHeadAttention(nn.Module):
+    """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`)."""
+
+    heads: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, context: jax.Array | None = None) -> jax.Array:
+        b, t, width = x.shape
+        head_dim = width // self.heads
+        if context is None:
+            qkv = nn.Dense(3 * width, dtype=self.dtype, kernel_init=dense_init, name="qkv")(x)
+            q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
+        else:
+            q = nn.Dense(width, dtype=self.dtype, kernel_init=dense_init, name="q")(x)
+            q = q.reshape(b, t, self.heads, head_dim)
+            kv = nn.Dense(2 * width, dtype=self.dtype, kernel_init=dense_init, name="kv")(context)
+            k, v = jnp.split(kv.reshape(b, context.shape[1], 2 * self.heads, head_dim), 2, axis=2)
+        out = attention(q, k, v).reshape(b, t, width)
+        return nn.Dense(width, dtype=self.dtype, kernel_init=dense_init, name="proj")(out)
+
+
+class LayerScale(nn.Module):
+    init_value: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        gamma = self.param("gamma", nn.initializers.constant(self.init_value), (x.shape[-1],))
+        return x * gamma.astype(x.dtype)

@@ -1,0 +1,106 @@
+"""Causal decoder LLM covering Llama-2 and Qwen2/Qwen2.5.
+
+RMSNorm, rotary embeddings (HF's half-split convention, so HF weights import unchanged), grouped-query
+attention with optional qkv bias, SwiGLU MLP, optional tied input/output embeddings, padding masks.
+Parameter names follow HF (`embed_tokens`, `layers_i/self_attn/q_proj`, `mlp/gate_proj`, `lm_head`).
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cronus_jax.model.config import LLMConfig
+from cronus_jax.model.layers import Dtype, attention, dense_init
+
+
+class RMSNorm(nn.Module):
+    eps: float
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        weight = self.param("weight", nn.initializers.ones, (x.shape[-1],))
+        x32 = x.astype(jnp.float32)
+        x32 = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)
+        return (x32.astype(self.dtype) * weight.astype(self.dtype))
+
+
+def rotary_tables(positions: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
+    """cos/sin of shape (B, T, head_dim) for integer positions (B, T)."""
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+    angles = positions.astype(jnp.float32)[..., None] * inv_freq
+    angles = jnp.concatenate([angles, angles], axis=-1)
+    return jnp.cos(angles), jnp.sin(angles)
+
+
+def apply_rotary(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
+    """Rotate (B, T, heads, head_dim) by the tables; the first and second halves form the pairs."""
+    half = x.shape[-1] // 2
+    rotated = jnp.concatenate([-x[..., half:], x[..., :half]], axis=-1)
+    cos, sin = cos[:, :, None, :], sin[:, :, None, :]
+    return (x.astype(jnp.float32) * cos + rotated.astype(jnp.float32) * sin).astype(x.dtype)
+
+
+class DecoderLayer(nn.Module):
+    config: LLMConfig
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, key_mask: jax.Array) -> jax.Array:
+        c = self.config
+        b, t, _ = x.shape
+
+        def proj(features: int, name: str, bias: bool) -> nn.Dense:
+            return nn.Dense(features, use_bias=bias, dtype=self.dtype, kernel_init=dense_init, name=name)
+
+        h = RMSNorm(c.norm_eps, self.dtype, name="input_layernorm")(x)
+        q = proj(c.heads * c.head_dim, "q_proj", c.qkv_bias)(h).reshape(b, t, c.heads, c.head_dim)
+        k = proj(c.kv_heads * c.head_dim, "k_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
+        v = proj(c.kv_heads * c.head_dim, "v_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
+        q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+        attn = attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=True)
+        x = x + proj(c.width, "o_proj", False)(attn.reshape(b, t, c.heads * c.head_dim))
+
+        h = RMSNorm(c.norm_eps, self.dtype, name="post_attention_layernorm")(x)
+        gate = proj(c.mlp_dim, "gate_proj", False)(h)
+        up = proj(c.mlp_dim, "up_proj", False)(h)
+        return x + proj(c.width, "down_proj", False)(nn.silu(gate) * up)
+
+
+class CausalLM(nn.Module):
+    config: LLMConfig
+    dtype: Dtype = jnp.float32
+    remat: bool = False
+
+    def setup(self):
+        c = self.config
+        self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
+        layer = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        self.layers = [layer(c, self.dtype, name=f"layers_{i}") for i in range(c.depth)]
+        self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
+        if not c.tie_embeddings:
+            self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, kernel_init=dense_init,
+                                    name="lm_head")
+
+    def embed(self, token_ids: jax.Array) -> jax.Array:
+        return self.embed_tokens(token_ids).astype(self.dtype)
+
+    def __call__(self, embeds: jax.Array, mask: jax.Array) -> jax.Array:
+        """embeds (B, T, D), mask (B, T) bool with True on real tokens -> final-norm hidden (B, T, D).
+
+        Positions count real tokens only, so right padding leaves every real token's state unchanged.
+        """
+        mask = mask.astype(bool)
+        positions = jnp.maximum(jnp.cumsum(mask, axis=-1) - 1, 0)
+        cos, sin = rotary_tables(positions, self.config.head_dim, self.config.rope_theta)
+        x = embeds.astype(self.dtype)
+        for layer in self.layers:
+            x = layer(x, cos, sin, mask)
+        return self.norm(x)
+
+    def logits(self, hidden: jax.Array) -> jax.Array:
+        if self.config.tie_embeddings:
+            return self.embed_tokens.attend(hidden.astype(jnp.float32))
+        return self.lm_head(hidden).astype(jnp.float32)

@@ -1,0 +1,37 @@
+"""The feature modulator: M learnable features -> the decoder's condition tokens.
+
+Past features each go through one shared Linear to the decoder width. The current feature goes through
+DIV: a Linear to n * (D // n) channels and GELU, split into n chunks, each chunk with its own Linear to
+the decoder width. A learnable positional embedding covers the (M - 1) + n tokens.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cronus_jax.model.layers import Dtype, dense_init
+
+
+class Modulator(nn.Module):
+    num_chunks: int
+    width: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, features: jax.Array) -> jax.Array:
+        """features (B, M, D), oldest first, current last -> condition tokens (B, M - 1 + n, width)."""
+        b, m, d = features.shape
+        n = self.num_chunks
+        chunk = d // n
+        current = nn.Dense(n * chunk, dtype=self.dtype, kernel_init=dense_init, name="div")(features[:, -1])
+        current = nn.gelu(current, approximate=False).reshape(b, n, chunk)
+        kernel = self.param("chunk_kernel", dense_init, (n, chunk, self.width))
+        bias = self.param("chunk_bias", nn.initializers.zeros, (n, self.width))
+        tokens = jnp.einsum("bnc,ncw->bnw", current, kernel.astype(self.dtype)) + bias.astype(self.dtype)
+        if m > 1:
+            past = nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="past_proj")(features[:, :-1])
+            tokens = jnp.concatenate([past, tokens], axis=1)
+        pos = self.param("pos_embed", dense_init, (tokens.shape[1], self.width))
+        return tokens + pos.astype(tokens.dtype)

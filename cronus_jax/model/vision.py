@@ -1,0 +1,110 @@
+"""The two ViT encoders (SigLIP and DINOv2 styles) and the fused featurizer.
+
+Parameter names follow timm's layout (`patch_embed`, `blocks_i/attn/qkv`, `ls1/gamma`, `attn_pool`, ...)
+so that importers map published weights one to one.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cronus_jax.model.config import ViTConfig
+from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init
+
+
+class ViTBlock(nn.Module):
+    config: ViTConfig
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = self.config
+
+        def residual(y: jax.Array, name: str) -> jax.Array:
+            return LayerScale(c.layer_scale, name=name)(y) if c.layer_scale is not None else y
+
+        h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm1")(x)
+        x = x + residual(MultiHeadAttention(c.heads, self.dtype, name="attn")(h), "ls1")
+        h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm2")(x)
+        return x + residual(Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h), "ls2")
+
+
+class AttentionPool(nn.Module):
+    """SigLIP's multihead attention-pooling (MAP) head: one learned query over all tokens.
+
+    CronusVLA never uses its output (the feature is an earlier block's patch tokens); it exists so the
+    parameter tree, its count and published checkpoints match the encoder exactly. Under `jit` XLA drops
+    the unused computation.
+    """
+
+    config: ViTConfig
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = self.config
+        latent = self.param("latent", dense_init, (1, 1, c.width))
+        latent = jnp.broadcast_to(latent.astype(x.dtype), (x.shape[0], 1, c.width))
+        y = MultiHeadAttention(c.heads, self.dtype, name="attn")(latent, context=x)
+        h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm")(y)
+        return (y + Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h))[:, 0]
+
+
+class ViT(nn.Module):
+    """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`."""
+
+    config: ViTConfig
+    dtype: Dtype = jnp.float32
+    remat: bool = False
+
+    @nn.compact
+    def __call__(self, pixels: jax.Array) -> jax.Array:
+        """pixels: (N, H, W, 3) float in [0, 1], already at `config.image_size`."""
+        c = self.config
+        mean = jnp.asarray(c.pixel_mean, jnp.float32)
+        std = jnp.asarray(c.pixel_std, jnp.float32)
+        x = ((pixels.astype(jnp.float32) - mean) / std).astype(self.dtype)
+        x = nn.Conv(c.width, (c.patch_size, c.patch_size), strides=c.patch_size, padding="VALID",
+                    dtype=self.dtype, kernel_init=dense_init, name="patch_embed")(x)
+        n = x.shape[0]
+        x = x.reshape(n, -1, c.width)
+        pos = self.param("pos_embed", dense_init, (1, c.num_patches, c.width))
+        x = x + pos.astype(x.dtype)
+        # Prefix tokens carry no position embedding (timm's `no_embed_class` layout of DINOv2-reg).
+        prefix = []
+        if c.class_token:
+            prefix.append(self.param("cls_token", nn.initializers.zeros, (1, 1, c.width)))
+        if c.num_registers:
+            prefix.append(self.param("reg_token", nn.initializers.zeros, (1, c.num_registers, c.width)))
+        if prefix:
+            prefix = jnp.concatenate(prefix, axis=1).astype(x.dtype)
+            x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
+
+        block = nn.remat(ViTBlock) if self.remat else ViTBlock
+        feature_index = c.feature_block % c.depth
+        feature = None
+        for i in range(c.depth):
+            x = block(c, self.dtype, name=f"blocks_{i}")(x)
+            if i == feature_index:
+                feature = x[:, c.num_prefix_tokens:]
+        x = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm")(x)
+        if c.attention_pool:
+            AttentionPool(c, self.dtype, name="attn_pool")(x)
+        return feature
+
+
+class FusedFeaturizer(nn.Module):
+    """DINOv2 and SigLIP patch features of the same image, concatenated on channels (DINOv2 first)."""
+
+    dino: ViTConfig
+    siglip: ViTConfig
+    dtype: Dtype = jnp.float32
+    remat: bool = False
+
+    @nn.compact
+    def __call__(self, pixels: jax.Array) -> jax.Array:
+        dino = ViT(self.dino, self.dtype, self.remat, name="dino")(pixels)
+        siglip = ViT(self.siglip, self.dtype, self.remat, name="siglip")(pixels)
+        return jnp.concatenate([dino, siglip], axis=-1)
