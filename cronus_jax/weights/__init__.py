@@ -1,0 +1,1 @@
+"""Importers that turn published checkpoints into cronus_jax parameter trees."""

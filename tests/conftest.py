@@ -1,0 +1,22 @@
+"""Shared test setup: CPU only, float32 matmuls, and one persistent compilation cache for the run."""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_default_matmul_precision", "highest")
+jax.config.update("jax_compilation_cache_dir", os.environ.get("CRONUS_JAX_CACHE", os.path.expanduser("~/.cache/cronus_jax/jax")))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+
+    return CronusConfig.from_dict(model_preset("tiny"))

@@ -1,0 +1,249 @@
+"""Behaviour of the tiny CronusVLA model: causality, padding, stop-gradient history, guidance, stage 1."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cronus_jax.model import cronus, diffusion
+from cronus_jax.model.llm import CausalLM
+
+B, T = 2, 12
+
+
+@pytest.fixture(scope="module")
+def model(tiny_config):
+    return cronus.CronusVLA(tiny_config)
+
+
+@pytest.fixture(scope="module")
+def params(model):
+    params = jax.jit(lambda r: cronus.init_params(model, r))(jax.random.key(0))
+    # The final DiT layer is zero-initialised (an untrained decoder predicts zero noise); give it
+    # weights so that tests can see the decoder respond to its inputs.
+    final = params["params"]["dit"]["final"]
+    final["kernel"] = 0.1 * jax.random.normal(jax.random.key(1), final["kernel"].shape)
+    return params
+
+
+@pytest.fixture(scope="module")
+def prompt():
+    ids = jax.random.randint(jax.random.key(2), (B, T), 0, 259)
+    return ids, jnp.ones((B, T), bool)
+
+
+@pytest.fixture(scope="module")
+def images(tiny_config):
+    return jax.random.uniform(jax.random.key(3), (B, tiny_config.num_frames, 224, 224, 3))
+
+
+# ---------------------------------------------------------------------------------------------------
+# LLM: causality and padding
+
+
+@pytest.fixture(scope="module")
+def llm(tiny_config):
+    module = CausalLM(tiny_config.llm)
+    embeds = jax.random.normal(jax.random.key(4), (B, T, tiny_config.llm.width))
+    variables = module.init(jax.random.key(5), embeds, jnp.ones((B, T), bool))
+    return jax.jit(lambda e, m: module.apply(variables, e, m)), embeds
+
+
+def test_changing_a_later_token_leaves_earlier_states_unchanged(llm):
+    apply, embeds = llm
+    mask = jnp.ones((B, T), bool)
+    base = apply(embeds, mask)
+    changed = apply(embeds.at[:, 7].add(3.0), mask)
+    np.testing.assert_array_equal(np.asarray(base[:, :7]), np.asarray(changed[:, :7]))
+    assert float(jnp.max(jnp.abs(base[:, 7:] - changed[:, 7:]))) > 1e-3
+
+
+def test_right_padding_leaves_real_tokens_unchanged(llm):
+    apply, embeds = llm
+    real = 8
+    mask = jnp.arange(T)[None].repeat(B, 0) < real
+    junk = embeds.at[:, real:].set(jax.random.normal(jax.random.key(6), (B, T - real, embeds.shape[-1])))
+    padded = apply(junk, mask)
+    junk2 = embeds.at[:, real:].set(-5.0)
+    padded2 = apply(junk2, mask)
+    np.testing.assert_allclose(np.asarray(padded[:, :real]), np.asarray(padded2[:, :real]), atol=1e-5)
+    # and equal to the unpadded sequence at the real positions (causality makes the tail irrelevant)
+    np.testing.assert_allclose(np.asarray(padded[:, :real]),
+                               np.asarray(apply(embeds, jnp.ones((B, T), bool))[:, :real]), atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Backbone: the learnable feature
+
+
+def test_right_padding_does_not_change_the_learnable_feature(model, params, prompt, images):
+    ids, _ = prompt
+    features = jax.jit(lambda p, x, i, m: model.apply(p, x, i, m, method=cronus.CronusVLA.features))
+    frame = images[:, -1]
+    real = 9
+    short_mask = jnp.arange(T)[None].repeat(B, 0) < real
+    padded_ids = jnp.where(short_mask, ids, 258)
+    f_pad = features(params, frame, padded_ids, short_mask)
+    # whatever sits in the padded slots, the feature is the same
+    f_junk = features(params, frame, jnp.where(short_mask, ids, 7), short_mask)
+    np.testing.assert_allclose(np.asarray(f_pad), np.asarray(f_junk), atol=1e-5)
+    f_full = features(params, frame, ids, jnp.ones((B, T), bool))
+    assert float(jnp.max(jnp.abs(f_full - f_pad))) > 1e-4  # the feature sits at the last *real* token
+    assert f_pad.shape == (B, model.config.llm.width)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Stage 2: multi-frame regularisation
+
+
+@pytest.fixture(scope="module")
+def loss_and_grads(model, params, prompt):
+    ids, mask = prompt
+    actions = jax.random.uniform(jax.random.key(7), (B, 16, 7), minval=-1, maxval=1)
+
+    def loss(p, imgs):
+        batch = cronus.PostTrainBatch(imgs, ids, mask, actions)
+        return cronus.post_train_loss(model, p, batch, jax.random.key(8))[0]
+
+    def reference(p, imgs, past_features):
+        """The same loss with past features computed elsewhere and passed in as constants."""
+        current = model.apply(p, imgs[:, -1], ids, mask, method=cronus.CronusVLA.features)
+        chunk = jnp.concatenate([past_features, current[:, None]], axis=1)
+        return cronus.diffusion_loss(model, p, chunk, actions, jax.random.key(8))
+
+    return (jax.jit(jax.value_and_grad(loss, argnums=(0, 1))),
+            jax.jit(jax.value_and_grad(reference, argnums=(0, 1))))
+
+
+def test_past_frames_get_no_gradient_and_backbone_gradient_equals_constant_history(
+        model, params, prompt, images, loss_and_grads):
+    grad_fn, reference_fn = loss_and_grads
+    ids, mask = prompt
+    loss, (g_params, g_images) = grad_fn(params, images)
+    g_images = np.asarray(g_images)
+    assert np.all(g_images[:, :-1] == 0.0), "past frames must receive exactly zero gradient"
+    assert np.abs(g_images[:, -1]).max() > 0.0, "the current frame must train the backbone"
+
+    m = model.config.num_frames
+    past_pixels = images[:, :-1].reshape((-1,) + images.shape[2:])
+    rep = lambda x: jnp.repeat(x, m - 1, axis=0)  # noqa: E731
+    past = model.apply(params, past_pixels, rep(ids), rep(mask), method=cronus.CronusVLA.features)
+    ref_loss, (ref_params, _) = reference_fn(params, images, past.reshape(B, m - 1, -1))
+    np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-6)
+    flat = jax.tree_util.tree_leaves_with_path(g_params)
+    ref_flat = dict(jax.tree_util.tree_leaves_with_path(ref_params))
+    for path, g in flat:
+        ref = np.asarray(ref_flat[path])
+        np.testing.assert_allclose(np.asarray(g), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max() + 1e-12,
+                                   err_msg=jax.tree_util.keystr(path))
+    backbone_norm = sum(float(jnp.sum(g**2)) for g in jax.tree_util.tree_leaves(g_params["params"]["backbone"]))
+    assert backbone_norm > 0.0
+
+
+def test_decoder_output_depends_on_past_frames(model, params, prompt, images):
+    ids, mask = prompt
+    chunk_fn = jax.jit(lambda p, x: cronus.frame_features(model, p, x, ids, mask))
+    eps_fn = jax.jit(lambda p, c: model.apply(p, jnp.zeros((B, 16, 7)), jnp.full((B,), 30), c,
+                                              jnp.zeros((B,), bool), method=cronus.CronusVLA.predict_noise))
+    perturbed = images.at[:, 0].set(1.0 - images[:, 0])
+    base, moved = chunk_fn(params, images), chunk_fn(params, perturbed)
+    np.testing.assert_array_equal(np.asarray(base[:, 1:]), np.asarray(moved[:, 1:]))
+    assert float(jnp.max(jnp.abs(base[:, 0] - moved[:, 0]))) > 1e-4
+    assert float(jnp.max(jnp.abs(eps_fn(params, base) - eps_fn(params, moved)))) > 1e-5
+
+
+# ---------------------------------------------------------------------------------------------------
+# Sampling
+
+
+def test_guidance_scale_one_equals_the_conditional_prediction(model, params):
+    c = model.config
+    chunk = jax.random.normal(jax.random.key(9), (B, c.num_frames, c.llm.width))
+    rng = jax.random.key(10)
+    guided = cronus.sample_actions(model, params, chunk, rng, guidance_scale=1.0)
+
+    schedule = diffusion.make_schedule(c.diffusion.beta_schedule, c.diffusion.train_steps, c.diffusion.sample_steps)
+    cond = lambda x, t: model.apply(params, x, t, chunk, jnp.zeros((B,), bool),  # noqa: E731
+                                    method=cronus.CronusVLA.predict_noise)
+    noise = jax.random.normal(jax.random.split(rng)[0], guided.shape)
+    conditional = diffusion.ddim_sample(cond, schedule, noise)
+    np.testing.assert_allclose(np.asarray(guided), np.asarray(conditional), atol=1e-5)
+
+    stronger = cronus.sample_actions(model, params, chunk, rng, guidance_scale=3.0)
+    assert float(jnp.max(jnp.abs(stronger - guided))) > 1e-4  # guidance does act when scale != 1
+    assert guided.shape == (B, c.decoder.chunk_length, c.decoder.action_dim)
+
+
+def test_policy_step_fills_the_fifo_and_returns_a_chunk(model, params, prompt, images):
+    ids, mask = prompt
+    step = jax.jit(lambda p, f, x, r: cronus.policy_step(model, p, f, x, ids, mask, r))
+    fifo = cronus.fifo_init(B, model.config)
+    for i in range(model.config.num_frames + 1):
+        actions, fifo = step(params, fifo, images[:, min(i, model.config.num_frames - 1)], jax.random.key(i))
+    assert actions.shape == (B, 16, 7)
+    np.testing.assert_array_equal(np.asarray(fifo.count), [model.config.num_past_frames] * B)
+    assert np.all(np.isfinite(np.asarray(actions)))
+
+
+def test_untrained_decoder_predicts_zero_noise(model):
+    fresh = jax.jit(lambda r: cronus.init_params(model, r))(jax.random.key(0))
+    c = model.config
+    chunk = jnp.ones((1, c.num_frames, c.llm.width))
+    eps = model.apply(fresh, jnp.ones((1, 16, 7)), jnp.array([5]), chunk, jnp.array([False]),
+                      method=cronus.CronusVLA.predict_noise)
+    np.testing.assert_array_equal(np.asarray(eps), 0.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Stage 1
+
+
+def test_pretrain_loss_is_cross_entropy_on_action_tokens_only(model, params, prompt, images):
+    ids, mask = prompt
+    tok = cronus.action_tokenizer(model.config)
+    actions = jnp.array([[0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 1.0], [0.0] * 7])
+    s1_ids, s1_mask, target = cronus.append_actions(ids, mask, actions, tok, pad_id=258)
+    batch = cronus.PretrainBatch(images[:, -1], s1_ids, s1_mask, target)
+    loss, metrics = jax.jit(lambda p: cronus.pretrain_loss(model, p, batch))(params)
+
+    logits = np.asarray(model.apply(params, images[:, -1], s1_ids, s1_mask, method=cronus.CronusVLA.text_logits),
+                        np.float64)
+    assert logits.shape == s1_ids.shape + (model.config.llm.vocab_size,)
+    ids_np, target_np = np.asarray(s1_ids), np.asarray(target)
+    nll, hits = [], []
+    for b in range(B):
+        for t in np.nonzero(target_np[b])[0]:
+            row = logits[b, t - 1]  # logit t-1 predicts token t
+            log_z = np.log(np.sum(np.exp(row - row.max()))) + row.max()
+            nll.append(log_z - row[ids_np[b, t]])
+            hits.append(np.argmax(row) == ids_np[b, t])
+    assert len(nll) == B * 7
+    np.testing.assert_allclose(float(loss), np.mean(nll), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["token_accuracy"]), np.mean(hits), atol=1e-6)
+    assert 0.0 <= float(metrics["action_l1"]) <= 2.0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Errors a user can cause
+
+
+def test_wrong_image_size_is_reported(model, params, prompt):
+    ids, mask = prompt
+    bad = jnp.zeros((B, model.config.num_frames, 256, 256, 3))
+    batch = cronus.PostTrainBatch(bad, ids, mask, jnp.zeros((B, 16, 7)))
+    with pytest.raises(ValueError, match=r"expected \('B', 4, 224, 224, 3\).*resize to 224x224"):
+        cronus.post_train_loss(model, params, batch, jax.random.key(0))
+
+
+def test_mismatched_frame_count_is_reported(model, params, prompt):
+    ids, mask = prompt
+    bad = jnp.zeros((B, 2, 224, 224, 3))
+    batch = cronus.PostTrainBatch(bad, ids, mask, jnp.zeros((B, 16, 7)))
+    with pytest.raises(ValueError, match=r"images carry 2 frames but the model takes 4 \(num_past_frames=3"):
+        cronus.post_train_loss(model, params, batch, jax.random.key(0))
+
+
+def test_single_frame_step_rejects_a_frame_stack(model, params, prompt, images):
+    ids, mask = prompt
+    with pytest.raises(ValueError, match=r"expected \('B', 224, 224, 3\)"):
+        cronus.policy_step(model, params, cronus.fifo_init(B, model.config), images, ids, mask, jax.random.key(0))
