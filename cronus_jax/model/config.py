@@ -93,8 +93,8 @@ class LLMConfig:
             raise ConfigError(f"{name}.family={self.family!r}; expected 'llama' or 'qwen2'.")
 
 
-DIT_SIZES = {  # width, depth, heads
-    "S": (384, 12, 6),
+DIT_SIZES = {  # width, depth, heads, as the release defines DiT-S/B/L
+    "S": (384, 6, 4),
     "B": (768, 12, 12),
     "L": (1024, 24, 16),
 }

@@ -2,8 +2,9 @@
 
 Sequence: [timestep embedding, K embedded noisy actions] + learnable positions. Each block: pre-LN
 self-attention, pre-LN cross-attention (keys/values from the condition tokens), pre-LN tanh-GELU MLP,
-residual around each; LayerNorms have no affine, eps 1e-6. The final Linear is zero-initialised, so an
-untrained decoder predicts zero noise.
+residual around each; LayerNorms have no affine, eps 1e-6. Initialisation follows the release: Xavier-
+uniform attention/MLP weights, N(0, 0.02) embedders, N(0, width^-0.5) positions, and a zero final Linear,
+so an untrained decoder predicts zero noise.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import jax.numpy as jnp
 
 from cronus_jax.model.config import DecoderConfig
 from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init
+
+xavier = nn.initializers.xavier_uniform()
 
 def timestep_sinusoid(t: jax.Array, dim: int = 256, max_period: float = 10_000.0) -> jax.Array:
     """(B,) timesteps -> (B, dim) [cos | sin] features, DiT's convention."""
@@ -47,10 +50,10 @@ class DiTBlock(nn.Module):
         def norm(name: str) -> nn.LayerNorm:
             return nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name=name)
 
-        x = x + MultiHeadAttention(c.heads, self.dtype, name="self_attn")(norm("norm1")(x))
-        x = x + MultiHeadAttention(c.heads, self.dtype, name="cross_attn")(norm("norm2")(x), context)
+        x = x + MultiHeadAttention(c.heads, self.dtype, xavier, name="attn")(norm("norm1")(x))
+        x = x + MultiHeadAttention(c.heads, self.dtype, xavier, name="cross_attn")(norm("norm2")(x), context)
         hidden = int(c.width * c.mlp_ratio)
-        return x + Mlp(hidden, True, self.dtype, name="mlp")(norm("norm3")(x))
+        return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
 
 class DiT(nn.Module):
@@ -66,7 +69,7 @@ class DiT(nn.Module):
             noisy_actions.astype(self.dtype))
         step = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
         x = jnp.concatenate([step[:, None], actions], axis=1)
-        pos = self.param("pos_embed", dense_init, (x.shape[1], c.width))
+        pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
         block = nn.remat(DiTBlock) if self.remat else DiTBlock
         context = context.astype(self.dtype)

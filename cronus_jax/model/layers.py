@@ -28,13 +28,14 @@ class Mlp(nn.Module):
     hidden: int
     approximate_gelu: bool
     dtype: Dtype = jnp.float32
+    kernel_init: Any = dense_init
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         out = x.shape[-1]
-        x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=dense_init, name="fc1")(x)
+        x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=self.kernel_init, name="fc1")(x)
         x = nn.gelu(x, approximate=self.approximate_gelu)
-        return nn.Dense(out, dtype=self.dtype, kernel_init=dense_init, name="fc2")(x)
+        return nn.Dense(out, dtype=self.dtype, kernel_init=self.kernel_init, name="fc2")(x)
 
 
 class MultiHeadAttention(nn.Module):
@@ -42,21 +43,25 @@ class MultiHeadAttention(nn.Module):
 
     heads: int
     dtype: Dtype = jnp.float32
+    kernel_init: Any = dense_init
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None = None) -> jax.Array:
         b, t, width = x.shape
         head_dim = width // self.heads
+
+        def dense(features: int, name: str) -> nn.Dense:
+            return nn.Dense(features, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
+
         if context is None:
-            qkv = nn.Dense(3 * width, dtype=self.dtype, kernel_init=dense_init, name="qkv")(x)
+            qkv = dense(3 * width, "qkv")(x)
             q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
         else:
-            q = nn.Dense(width, dtype=self.dtype, kernel_init=dense_init, name="q")(x)
-            q = q.reshape(b, t, self.heads, head_dim)
-            kv = nn.Dense(2 * width, dtype=self.dtype, kernel_init=dense_init, name="kv")(context)
+            q = dense(width, "q")(x).reshape(b, t, self.heads, head_dim)
+            kv = dense(2 * width, "kv")(context)
             k, v = jnp.split(kv.reshape(b, context.shape[1], 2 * self.heads, head_dim), 2, axis=2)
         out = attention(q, k, v).reshape(b, t, width)
-        return nn.Dense(width, dtype=self.dtype, kernel_init=dense_init, name="proj")(out)
+        return dense(width, "proj")(out)
 
 
 class LayerScale(nn.Module):

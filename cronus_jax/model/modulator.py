@@ -1,8 +1,9 @@
 """The feature modulator: M learnable features -> the decoder's condition tokens.
 
 Past features each go through one shared Linear to the decoder width. The current feature goes through
-DIV: a Linear to n * (D // n) channels and GELU, split into n chunks, each chunk with its own Linear to
-the decoder width. A learnable positional embedding covers the (M - 1) + n tokens.
+DIV: a Linear to n * (D // n) channels and GELU, split into n chunks, and one Linear shared by the
+chunks to the decoder width (as the release does). A learnable positional embedding covers the
+(M - 1) + n tokens.
 """
 
 from __future__ import annotations
@@ -27,11 +28,9 @@ class Modulator(nn.Module):
         chunk = d // n
         current = nn.Dense(n * chunk, dtype=self.dtype, kernel_init=dense_init, name="div")(features[:, -1])
         current = nn.gelu(current, approximate=False).reshape(b, n, chunk)
-        kernel = self.param("chunk_kernel", dense_init, (n, chunk, self.width))
-        bias = self.param("chunk_bias", nn.initializers.zeros, (n, self.width))
-        tokens = jnp.einsum("bnc,ncw->bnw", current, kernel.astype(self.dtype)) + bias.astype(self.dtype)
-        if m > 1:
-            past = nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="past_proj")(features[:, :-1])
-            tokens = jnp.concatenate([past, tokens], axis=1)
-        pos = self.param("pos_embed", dense_init, (tokens.shape[1], self.width))
+        tokens = nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="chunk_proj")(current)
+        # Built even when M = 1 (zero past tokens), as in the release, so the parameter tree is the same.
+        past = nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="past_proj")(features[:, :-1])
+        tokens = jnp.concatenate([past, tokens], axis=1)
+        pos = self.param("pos_embed", nn.initializers.normal(self.width**-0.5), (tokens.shape[1], self.width))
         return tokens + pos.astype(tokens.dtype)
