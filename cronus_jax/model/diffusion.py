@@ -79,49 +79,51 @@ def guided(eps_cond: jax.Array, eps_uncond: jax.Array, scale: float) -> jax.Arra
     return eps_uncond + scale * (eps_cond - eps_uncond)
 
 
+def _acp_prev(schedule: Schedule, i: jax.Array) -> jax.Array:
+    return jnp.where(i > 0, schedule.alphas_cumprod[jnp.maximum(i - 1, 0)], 1.0)
+
+
+def ddim_step(schedule: Schedule, x: jax.Array, i: jax.Array, eps: jax.Array, eta: float = 0.0,
+              noise: jax.Array | None = None) -> jax.Array:
+    """x at schedule step i -> step i - 1 (step -1 is the clean sample); `noise` is used when eta > 0."""
+    x0 = predict_x0(schedule, x, jnp.full((x.shape[0],), i, jnp.int32), eps)
+    acp, acp_prev = schedule.alphas_cumprod[i], _acp_prev(schedule, i)
+    sigma = eta * jnp.sqrt((1 - acp_prev) / (1 - acp)) * jnp.sqrt(1 - acp / acp_prev)
+    out = jnp.sqrt(acp_prev) * x0 + jnp.sqrt(1 - acp_prev - sigma**2) * eps
+    return out if noise is None else out + sigma * noise
+
+
+def ddpm_step(schedule: Schedule, x: jax.Array, i: jax.Array, eps: jax.Array, noise: jax.Array) -> jax.Array:
+    """Ancestral step i -> i - 1: the posterior mean plus its fixed small standard deviation times
+    `noise` (no noise on the last step)."""
+    x0 = predict_x0(schedule, x, jnp.full((x.shape[0],), i, jnp.int32), eps)
+    acp, acp_prev, beta = schedule.alphas_cumprod[i], _acp_prev(schedule, i), schedule.betas[i]
+    mean = beta * jnp.sqrt(acp_prev) / (1 - acp) * x0 + (1 - acp_prev) * jnp.sqrt(1 - beta) / (1 - acp) * x
+    std = jnp.sqrt(beta * (1 - acp_prev) / (1 - acp))
+    return mean + jnp.where(i > 0, std, 0.0) * noise
+
+
+def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array) -> jax.Array:
+    b = noise.shape[0]
+
+    def body(x, i):
+        eps = eps_fn(x, schedule.timesteps[jnp.full((b,), i, jnp.int32)])
+        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
+        return step(schedule, x, i, eps, fresh), None
+
+    x, _ = jax.lax.scan(body, noise, jnp.arange(int(schedule.betas.shape[0]) - 1, -1, -1))
+    return x
+
+
 def ddim_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, eta: float = 0.0,
                 rng: jax.Array | None = None) -> jax.Array:
     """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`). No clipping."""
-    steps = int(schedule.betas.shape[0])
     if eta > 0 and rng is None:
         raise ValueError("ddim_sample with eta > 0 needs an rng key.")
-    rng = jax.random.key(0) if rng is None else rng
-    b = noise.shape[0]
-
-    def body(x, i):
-        idx = jnp.full((b,), i, jnp.int32)
-        eps = eps_fn(x, schedule.timesteps[idx])
-        x0 = predict_x0(schedule, x, idx, eps)
-        acp = schedule.alphas_cumprod[i]
-        acp_prev = jnp.where(i > 0, schedule.alphas_cumprod[jnp.maximum(i - 1, 0)], 1.0)
-        sigma = eta * jnp.sqrt((1 - acp_prev) / (1 - acp)) * jnp.sqrt(1 - acp / acp_prev)
-        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
-        x = jnp.sqrt(acp_prev) * x0 + jnp.sqrt(1 - acp_prev - sigma**2) * eps + sigma * fresh
-        return x, None
-
-    x, _ = jax.lax.scan(body, noise, jnp.arange(steps - 1, -1, -1))
-    return x
+    step = lambda s, x, i, eps, fresh: ddim_step(s, x, i, eps, eta, fresh if eta > 0 else None)  # noqa: E731
+    return _sample(step, eps_fn, schedule, noise, jax.random.key(0) if rng is None else rng)
 
 
 def ddpm_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array) -> jax.Array:
-    """Ancestral sampling with the fixed small (posterior) variance."""
-    steps = int(schedule.betas.shape[0])
-    b = noise.shape[0]
-    acp = schedule.alphas_cumprod
-    acp_prev = jnp.concatenate([jnp.ones((1,)), acp[:-1]])
-    posterior_var = schedule.betas * (1 - acp_prev) / (1 - acp)
-    # log-variance clipped at step 0 (whose variance is 0), as in improved diffusion
-    log_var = jnp.log(jnp.concatenate([posterior_var[1:2], posterior_var[1:]]))
-    coef_x0 = schedule.betas * jnp.sqrt(acp_prev) / (1 - acp)
-    coef_xt = (1 - acp_prev) * jnp.sqrt(1 - schedule.betas) / (1 - acp)
-
-    def body(x, i):
-        idx = jnp.full((b,), i, jnp.int32)
-        x0 = predict_x0(schedule, x, idx, eps_fn(x, schedule.timesteps[idx]))
-        mean = coef_x0[i] * x0 + coef_xt[i] * x
-        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
-        x = mean + jnp.where(i > 0, jnp.exp(0.5 * log_var[i]), 0.0) * fresh
-        return x, None
-
-    x, _ = jax.lax.scan(body, noise, jnp.arange(steps - 1, -1, -1))
-    return x
+    """Ancestral sampling with the fixed small (posterior) variance over every training step."""
+    return _sample(ddpm_step, eps_fn, schedule, noise, rng)
