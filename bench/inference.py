@@ -1,0 +1,146 @@
+"""Inference benchmark: one CronusVLA control step (backbone on the current frame, modulator, DDIM with
+guidance, FIFO update) with random bf16 weights, against the device's physical floor.
+
+    python bench/inference.py --variants qwen05b llama7b --batches 1 8 64 --out results.json
+
+Per variant and batch: median step latency over many timed steps after warm-up, steps/s, XLA's FLOP
+count of the step, peak device memory; and per device: measured copy bandwidth and bf16 matmul rate,
+from which the floors max(weight bytes / bandwidth, FLOPs / matmul rate) follow. Needs only jax and flax
+(no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from cronus_jax.model import cronus  # noqa: E402
+from cronus_jax.model.config import CronusConfig  # noqa: E402
+from cronus_jax.model.presets import model_preset  # noqa: E402
+
+PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
+
+
+def timed(fn, *args, warmup: int = 3, iters: int = 30) -> list[float]:
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def device_ceilings() -> dict[str, float]:
+    """Measured device-to-device bandwidth (bytes read + written) and dense bf16 matmul rate."""
+    n = 1 << 28 if jax.default_backend() != "cpu" else 1 << 22
+    x = jax.random.normal(jax.random.key(0), (n,), jnp.bfloat16)
+    scale = jax.jit(lambda v: v * jnp.bfloat16(1.5))
+    t = statistics.median(timed(scale, x, iters=20))
+    size = 8192 if jax.default_backend() != "cpu" else 1024
+    a = jax.random.normal(jax.random.key(1), (size, size), jnp.bfloat16)
+    b = jax.random.normal(jax.random.key(2), (size, size), jnp.bfloat16)
+    mm = jax.jit(lambda p, q: p @ q)
+    tm = statistics.median(timed(mm, a, b, iters=20))
+    return {"bandwidth_bytes_per_s": 2 * n * 2 / t, "bf16_flops_per_s": 2 * size**3 / tm}
+
+
+def random_params(model: cronus.CronusVLA, dtype) -> dict:
+    """N(0, 0.02) weights of the right shapes, drawn on the device directly in `dtype`."""
+    shapes = cronus.abstract_params(model)
+    leaves, tree = jax.tree_util.tree_flatten(shapes)
+
+    @jax.jit
+    def draw(key):
+        keys = jax.random.split(key, len(leaves))
+        return [0.02 * jax.random.normal(k, s.shape, dtype) for k, s in zip(keys, leaves)]
+
+    return jax.tree_util.tree_unflatten(tree, draw(jax.random.key(0)))
+
+
+def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
+    """Bytes of the weights one step must read: all but the LM head (no logits at inference), SigLIP's
+    pooling head, and each encoder's last block and final norm (the feature is the second-to-last block)."""
+    last = {"dino": f"blocks_{config.dino.depth - 1}", "siglip": f"blocks_{config.siglip.depth - 1}"}
+    total = 0
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        keys = [getattr(k, "key", "") for k in path]
+        vit = keys[3] if keys[2:3] == ["vision"] else None
+        if "lm_head" in keys or "attn_pool" in keys or (vit and keys[4] in (last[vit], "norm")):
+            continue
+        total += math.prod(leaf.shape) * dtype_bytes
+    return total
+
+
+def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
+    config = CronusConfig.from_dict(model_preset(variant))
+    model = cronus.CronusVLA(config, dtype=jnp.bfloat16)
+    params = random_params(model, jnp.bfloat16)
+    weight_bytes = used_weight_bytes(params, config, 2)
+    rows = []
+    for batch in batches:
+        s = config.image_size
+        images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
+        ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, 1000)
+        mask = jnp.ones((batch, PROMPT_TOKENS), bool)
+        fifo = cronus.fifo_init(batch, config, jnp.bfloat16)
+        step = jax.jit(lambda p, f, x, i, m, r: cronus.policy_step(model, p, f, x, i, m, r))
+        compiled = step.lower(params, fifo, images, ids, mask, jax.random.key(3)).compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list) else cost
+        flops = float(cost.get("flops", float("nan")))
+        state = {"fifo": fifo}
+
+        def run(p, x, i, m, r):
+            actions, state["fifo"] = compiled(p, state["fifo"], x, i, m, r)
+            return actions
+
+        times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
+        stats = jax.devices()[0].memory_stats() or {}
+        median = statistics.median(times)
+        rows.append({"variant": variant, "batch": batch, "median_ms": 1e3 * median,
+                     "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
+                     "steps_per_s": batch / median, "flops": flops, "weight_bytes": weight_bytes,
+                     "peak_memory_gib": stats.get("peak_bytes_in_use", float("nan")) / 2**30})
+        print(json.dumps(rows[-1]), flush=True)
+    del params
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--variants", nargs="+", default=["qwen05b", "llama7b"])
+    parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 64])
+    parser.add_argument("--iters", type=int, default=30)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    ceilings = device_ceilings()
+    device = jax.devices()[0]
+    print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
+    rows = []
+    for variant in args.variants:
+        rows += bench_variant(variant, args.batches, args.iters)
+    for r in rows:
+        r["floor_ms_bytes"] = 1e3 * r["weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
+        r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
+    print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9}")
+    for r in rows:
+        print(f"{r['variant']:8} {r['batch']:5d} {r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
+              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {r['peak_memory_gib']:9.2f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"device": device.device_kind, "jax": jax.__version__,
+                                              "ceilings": ceilings, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
