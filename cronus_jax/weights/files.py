@@ -85,17 +85,34 @@ def _read_torch(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def read_json(path: Path, expected: str) -> Any:
+    """A JSON file, or a one-line error naming it and what it should have been."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path.parent} has no {path.name}; expected {expected}.")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e}); expected {expected}.") from None
+
+
+def raise_on_mismatch(what: str, missing: list[str], bad_shape: list[str], unexpected: list[str]) -> None:
+    """One ValueError listing every missing key, wrong shape and unexpected key, or nothing."""
+    if not (missing or bad_shape or unexpected):
+        return
+    parts = []
+    if missing:
+        parts.append(f"missing keys: {', '.join(missing)}")
+    if bad_shape:
+        parts.append(f"wrong shapes: {'; '.join(bad_shape)}")
+    if unexpected:
+        parts.append(f"unexpected keys: {', '.join(unexpected)}")
+    raise ValueError(f"{what} ({'. '.join(parts)}).")
+
+
 def read_hf_dir(directory: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """An HF model directory -> (config.json dict, merged state dict), single-file or sharded."""
     directory = Path(directory)
-    config_path = directory / "config.json"
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{directory} has no config.json; expected an HF model directory "
-                                "(config.json plus safetensors).")
-    try:
-        config = json.loads(config_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{config_path} is not valid JSON: {e}") from None
+    config = read_json(directory / "config.json", "an HF model directory (config.json plus safetensors)")
     index_path = directory / HF_INDEX
     if index_path.is_file():
         try:

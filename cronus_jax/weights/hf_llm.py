@@ -15,6 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from cronus_jax.model.config import LLMConfig
+from cronus_jax.weights.files import raise_on_mismatch
 
 FAMILIES = ("llama", "qwen2")
 _ATTN = ("q_proj", "k_proj", "v_proj", "o_proj")
@@ -164,16 +165,8 @@ def llm_params_from_hf(state: Mapping[str, Any], config: LLMConfig, prefix: str 
                 bad_shape.append(problem)
             continue
         unexpected.append(f"{key} {np.shape(state[key])}")
-    if missing or bad_shape or unexpected:
-        parts = []
-        if missing:
-            parts.append(f"missing keys: {', '.join(missing)}")
-        if bad_shape:
-            parts.append(f"wrong shapes: {'; '.join(bad_shape)}")
-        if unexpected:
-            parts.append(f"unexpected keys: {', '.join(unexpected)}")
-        raise ValueError(f"The HF checkpoint does not match the {config.family} LLMConfig ("
-                         f"{'. '.join(parts)}).")
+    raise_on_mismatch(f"The HF checkpoint does not match the {config.family} LLMConfig", missing, bad_shape,
+                      unexpected)
     return params
 
 

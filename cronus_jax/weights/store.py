@@ -19,6 +19,8 @@ from typing import Any
 
 import orbax.checkpoint as ocp
 
+from cronus_jax.weights.files import read_json
+
 FORMAT, VERSION = "cronus_jax.weights", 1
 KINDS = ("cronus", "llm", "vit")
 
@@ -54,15 +56,8 @@ def save_converted(out_dir: str | Path, kind: str, model: dict[str, Any], params
 
 
 def read_meta(directory: str | Path) -> dict[str, Any]:
-    directory = Path(directory)
-    path = directory / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{directory} has no config.json; expected a directory written by "
-                                "`python -m cronus_jax.weights.convert`.")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e}); expected the converter's config.json.") from None
+    path = Path(directory) / "config.json"
+    meta = read_json(path, "a directory written by `python -m cronus_jax.weights.convert`")
     if meta.get("format") != FORMAT or meta.get("kind") not in KINDS:
         raise ValueError(f"{path} is not a converted-weights config (format={meta.get('format')!r}, "
                          f"kind={meta.get('kind')!r}); expected format {FORMAT!r}.")

@@ -40,6 +40,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig
+from cronus_jax.weights.files import raise_on_mismatch
 
 STYLES = ("siglip", "dinov2")
 DINOV2_INIT_VALUES = 1e-5  # timm's LayerScale init for DINOv2; only an init value, never read on import
@@ -302,19 +303,6 @@ def _set(tree: dict[str, Any], path: Iterable[str], value: Any) -> None:
     tree[leaf] = value
 
 
-def _raise(what: str, missing: list[str], bad_shape: list[str], unexpected: list[str]) -> None:
-    if not (missing or bad_shape or unexpected):
-        return
-    parts = []
-    if missing:
-        parts.append(f"missing keys: {', '.join(missing)}")
-    if bad_shape:
-        parts.append(f"wrong shapes: {'; '.join(bad_shape)}")
-    if unexpected:
-        parts.append(f"unexpected keys: {', '.join(unexpected)}")
-    raise ValueError(f"{what} ({'. '.join(parts)}).")
-
-
 def vit_params_from_timm(state: Mapping[str, Any], config: ViTConfig | Mapping[str, Any], prefix: str = "", *,
                          allow_unused: Sequence[str] = (), resize_pos_embed: bool = False) -> dict[str, Any]:
     """A flat timm state dict -> the exact `ViT(config)` parameter tree (numpy, dtypes kept).
@@ -360,7 +348,7 @@ def vit_params_from_timm(state: Mapping[str, Any], config: ViTConfig | Mapping[s
     what = "The timm checkpoint does not match the ViTConfig"
     if missing or unexpected:
         what += _layout_hint(state, prefix)
-    _raise(what, missing, bad_shape, unexpected)
+    raise_on_mismatch(what, missing, bad_shape, unexpected)
     return params
 
 
@@ -416,7 +404,7 @@ def vit_params_to_timm(params: Mapping[str, Any], config: ViTConfig | Mapping[st
         state[prefix + name] = value
     known = {path for _, path, _, _ in rows}
     unexpected = [f"{'/'.join(path)} {np.shape(leaf)}" for path, leaf in _leaves(params) if path not in known]
-    _raise("The ViT parameters do not match the ViTConfig", missing, bad_shape, unexpected)
+    raise_on_mismatch("The ViT parameters do not match the ViTConfig", missing, bad_shape, unexpected)
     return state
 
 
