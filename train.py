@@ -1,17 +1,46 @@
-"""Training entry point: stage 1 (discrete pretraining), stage 2 (multi-frame post-training), finetuning.
+"""Training: stage 1 (single-frame discrete pretraining), stage 2 (multi-frame post-training) and
+finetuning, chosen by the config file.
 
-The training loop (optimiser, sharded train step, checkpoints) is not built yet; until it is, this
-command says so and exits with status 2 rather than pretending to train.
+    python train.py --config configs/post_train.py:tiny --workdir runs/tiny --config.optim.lr=2e-5
+
+Rerunning with the same --workdir resumes from its latest checkpoint. SIGTERM saves, then exits.
+Multi-host: pass --distributed to call jax.distributed.initialize() (each host reads its own data).
 """
 
+import json
 import sys
 
-MESSAGE = """train.py: the training loop is not implemented yet (it is the open "Training" issue).
-What exists today is the complete model: run it end to end on generated frames with
-    python -m cronus_jax.tools.forward --config configs/post_train.py:tiny
-and count a config's parameters with
-    python -m cronus_jax.tools.params --config configs/post_train.py:qwen05b"""
+from absl import flags, logging
+from ml_collections import config_flags
+
+from cronus_jax.cli import run
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant, e.g. configs/post_train.py:tiny.")
+_WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, TensorBoard logs and assets go.")
+_DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first (multi-host).")
+_PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar with ETA.")
+
+
+def main(argv):
+    del argv
+    if _CONFIG.value is None or not _WORKDIR.value:
+        print("error: --config and --workdir are required, e.g. "
+              "python train.py --config configs/post_train.py:tiny --workdir runs/tiny", file=sys.stderr)
+        sys.exit(2)
+    import jax
+
+    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+    if _DISTRIBUTED.value:
+        jax.distributed.initialize()
+    from cronus_jax.train.loop import TrainingDiverged, train
+
+    try:
+        metrics = train(_CONFIG.value, _WORKDIR.value, progress=_PROGRESS.value)
+    except TrainingDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
+    print(json.dumps(metrics))
+
 
 if __name__ == "__main__":
-    print(MESSAGE, file=sys.stderr)
-    sys.exit(2)
+    run(main)

@@ -1,0 +1,1 @@
+"""Data sources: the RLDS pipeline and an in-memory synthetic source."""

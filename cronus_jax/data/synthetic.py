@@ -1,0 +1,100 @@
+"""A synthetic demonstration source held in memory: procedurally drawn frames of a red block that an
+invisible expert pushes towards a green target, with the expert's actions.
+
+It stands in for the RLDS pipeline where no dataset is given (benchmarks, tests, and the training loop
+until the generated MJX demonstrations exist). It is not robot data: the "action" is the block's own
+planar motion, normalised to [-1, 1], with a gripper channel that closes once the block is near the
+target. Batches are a pure function of (seed, step), so a resumed run sees exactly the batches an
+uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from cronus_jax.model.cronus import PostTrainBatch, PretrainBatch
+from cronus_jax.text import ByteTokenizer, encode_prompt, pad_batch
+
+INSTRUCTIONS = ("push the red block to the green square", "move the red block onto the green square")
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticSpec:
+    episodes: int = 32
+    episode_length: int = 16
+    image_size: int = 224
+    num_frames: int = 4  # M
+    chunk_length: int = 16  # K
+    action_dim: int = 7
+    prompt_length: int = 64
+    seed: int = 0
+
+
+def _draw(size: int, block: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    y, x = np.mgrid[0:size, 0:size]
+    img = np.stack([150 + 30 * np.sin(x / 9.0), 110 + 20 * np.sin(x / 9.0), 70 + 0 * x], -1)
+    img = img + rng.normal(0, 3, img.shape)
+    half = size // 16
+    for (cx, cy), colour in ((target, (40, 190, 60)), (block, (200, 30, 30))):
+        px, py = int(cx * size), int(cy * size)
+        img[max(py - half, 0):py + half, max(px - half, 0):px + half] = colour
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+class SyntheticDemos:
+    """Episodes are rendered once; `post_train_batch(step, b)` / `pretrain_batch(step, b)` sample windows."""
+
+    def __init__(self, spec: SyntheticSpec):
+        self.spec = spec
+        rng = np.random.default_rng(spec.seed)
+        n, t = spec.episodes, spec.episode_length
+        self.frames = np.empty((n, t, spec.image_size, spec.image_size, 3), np.uint8)
+        self.actions = np.zeros((n, t, spec.action_dim), np.float32)
+        self.instruction = rng.integers(0, len(INSTRUCTIONS), n)
+        for e in range(n):
+            block, target = rng.uniform(0.15, 0.85, 2), rng.uniform(0.15, 0.85, 2)
+            for s in range(t):
+                self.frames[e, s] = _draw(spec.image_size, block, target, rng)
+                move = np.clip((target - block) / max(t - s, 1) * 4.0, -0.05, 0.05)
+                self.actions[e, s, :2] = move / 0.05  # normalised planar motion
+                self.actions[e, s, -1] = 1.0 if np.linalg.norm(target - block) > 0.05 else -1.0
+                block = block + move
+        tok = ByteTokenizer()
+        prompts = [encode_prompt(text, tok) for text in INSTRUCTIONS]
+        self.prompt_ids, self.prompt_mask = pad_batch(prompts, tok.pad_id, spec.prompt_length)
+        self.pad_id = tok.pad_id
+
+    def _sample(self, step: int, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        rng = np.random.default_rng((self.spec.seed, step))
+        return rng.integers(0, self.spec.episodes, batch), rng.integers(0, self.spec.episode_length, batch)
+
+    def _window(self, episodes: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        spec = self.spec
+        past = np.maximum(steps[:, None] - np.arange(spec.num_frames - 1, -1, -1), 0)  # floored at 0
+        images = self.frames[episodes[:, None], past]
+        future = steps[:, None] + np.arange(spec.chunk_length)
+        actions = self.actions[episodes[:, None], np.minimum(future, spec.episode_length - 1)]
+        beyond = future >= spec.episode_length
+        actions[..., :-1] = np.where(beyond[..., None], 0.0, actions[..., :-1])  # relative dims: zero motion
+        return images, actions  # the gripper repeats its last value past the end
+
+    def post_train_batch(self, step: int, batch: int) -> PostTrainBatch:
+        episodes, steps = self._sample(step, batch)
+        images, actions = self._window(episodes, steps)
+        which = self.instruction[episodes]
+        return PostTrainBatch(images, self.prompt_ids[which], self.prompt_mask[which], actions)
+
+    def pretrain_batch(self, step: int, batch: int, tokenizer) -> PretrainBatch:
+        from cronus_jax.model.cronus import append_actions
+
+        episodes, steps = self._sample(step, batch)
+        which = self.instruction[episodes]
+        # stage 1 prompts end before the cognition suffix: the action tokens follow the prompt
+        ids, mask = self.prompt_ids[which].copy(), self.prompt_mask[which].copy()
+        last = mask.sum(axis=1) - 1
+        ids[np.arange(batch), last] = self.pad_id
+        mask[np.arange(batch), last] = False
+        ids, mask, target = append_actions(ids, mask, self.actions[episodes, steps], tokenizer, self.pad_id)
+        return PretrainBatch(self.frames[episodes, steps], np.asarray(ids), np.asarray(mask), np.asarray(target))

@@ -1,0 +1,1 @@
+"""Training: optimiser, sharding, train state and step, checkpoints, the loop."""

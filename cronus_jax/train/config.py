@@ -1,0 +1,59 @@
+"""The training config every `configs/*.py` file starts from (ml_collections; any field can be overridden
+on the command line, e.g. `--config.optim.lr=2e-5`). Defaults are the release's (REFERENCE section 1)."""
+
+from __future__ import annotations
+
+import ml_collections
+
+from cronus_jax.model.presets import model_preset
+
+# Per variant: (global batch, steps) of the release, and what the tiny CPU run uses instead.
+RELEASE_SCHEDULE = {"tiny": (8, 300), "qwen05b": (1024, 40_000), "llama7b": (512, 50_000)}
+
+
+def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
+    batch, steps = RELEASE_SCHEDULE.get(variant, (8, 300))
+    c = ml_collections.ConfigDict()
+    c.variant = variant
+    c.stage = stage
+    c.seed = 0
+    c.model = model_preset(variant)
+
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "synthetic"
+    c.data.batch_size = batch
+    c.data.episodes = 32
+    c.data.episode_length = 16
+    c.data.prompt_length = 96  # byte-level prompts of the synthetic source are ~80 tokens
+    c.data.seed = 0
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 4e-5
+    c.optim.schedule = "constant"
+    c.optim.warmup_steps = 0
+    c.optim.clip = 1.0
+    c.optim.weight_decay = 0.0
+    c.optim.b1, c.optim.b2, c.optim.eps = 0.9, 0.999, 1e-8
+    c.optim.grad_accum = 1
+    c.optim.freeze = ()  # regexes over 'params/backbone/vision/...'
+    c.optim.ema_decay = ml_collections.config_dict.placeholder(float)
+
+    c.train = ml_collections.ConfigDict()
+    c.train.steps = steps
+    c.train.precision = "bfloat16"
+    c.train.remat = False
+    c.train.log_every = 10
+    c.train.checkpoint_every = 1000
+    c.train.keep_last = 3
+    c.train.keep_every = ml_collections.config_dict.placeholder(int)
+    c.train.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1})
+
+    c.init = ml_collections.ConfigDict()
+    c.init.checkpoint = ""  # a training workdir or a converted-weights directory
+    c.init.parts = ("backbone", "modulator", "dit", "uncondition")
+
+    if variant == "tiny":  # seconds per step on 2 CPU cores; a clearly falling loss in minutes
+        c.optim.lr = 1e-3
+        c.train.precision = "float32"
+        c.train.checkpoint_every = 100
+    return c

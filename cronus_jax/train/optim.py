@@ -1,0 +1,66 @@
+"""The optimiser: AdamW with the release's defaults, global-norm clipping, optional freezing by parameter
+path, gradient accumulation, and the learning-rate schedule."""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Sequence
+
+import jax
+import optax
+
+from cronus_jax.model.config import ConfigError
+
+SCHEDULES = ("constant", "linear", "cosine")
+
+
+def learning_rate(optim: Any, total_steps: int) -> optax.Schedule:
+    """lr with optional linear warm-up, then constant, linear decay to 0, or cosine decay to 0."""
+    lr, warmup = float(optim.lr), int(optim.warmup_steps)
+    if optim.schedule not in SCHEDULES:
+        raise ConfigError(f"optim.schedule={optim.schedule!r}; expected one of {SCHEDULES}.")
+    decay_steps = max(total_steps - warmup, 1)
+    main = {"constant": optax.constant_schedule(lr),
+            "linear": optax.linear_schedule(lr, 0.0, decay_steps),
+            "cosine": optax.cosine_decay_schedule(lr, decay_steps)}[optim.schedule]
+    if warmup <= 0:
+        return main
+    return optax.join_schedules([optax.linear_schedule(0.0, lr, warmup), main], [warmup])
+
+
+def path_string(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path)
+
+
+def frozen_labels(params: Any, patterns: Sequence[str]) -> Any:
+    """'frozen' for every parameter whose path ('params/backbone/vision/...') matches a pattern, else 'train'."""
+    compiled = []
+    for p in patterns:
+        try:
+            compiled.append(re.compile(p))
+        except re.error as e:
+            raise ConfigError(f"optim.freeze pattern {p!r} is not a valid regular expression ({e}).") from None
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "frozen" if any(c.search(path_string(path)) for c in compiled) else "train", params)
+
+
+def make_optimizer(optim: Any, total_steps: int, params: Any) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """-> (the transformation, its lr schedule). `params` may be abstract (only paths are read)."""
+    if float(optim.clip) <= 0:
+        raise ConfigError(f"optim.clip={optim.clip} must be positive (the release clips at 1.0).")
+    if int(optim.grad_accum) < 1:
+        raise ConfigError(f"optim.grad_accum={optim.grad_accum} must be >= 1.")
+    schedule = learning_rate(optim, total_steps)
+    tx = optax.chain(
+        optax.clip_by_global_norm(float(optim.clip)),
+        optax.adamw(schedule, b1=float(optim.b1), b2=float(optim.b2), eps=float(optim.eps),
+                    weight_decay=float(optim.weight_decay)),
+    )
+    if optim.freeze:
+        labels = frozen_labels(params, tuple(optim.freeze))
+        if "train" not in jax.tree_util.tree_leaves(labels):
+            raise ConfigError(f"optim.freeze={list(optim.freeze)} freezes every parameter; nothing would train.")
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+    if int(optim.grad_accum) > 1:
+        tx = optax.MultiSteps(tx, every_k_schedule=int(optim.grad_accum))
+    return tx, schedule

@@ -1,0 +1,210 @@
+"""The training loop: exact resume, sharded equivalence, SIGTERM, NaN guard, stage transfer, config errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from cronus_jax.model.config import ConfigError
+from cronus_jax.train import checkpoint
+from cronus_jax.train.loop import TrainingDiverged, plan, train
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(batch_size=2, episodes=4, episode_length=6)
+
+
+def _config(module="post_train", steps=4, **train_overrides):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(module, ROOT / "configs" / f"{module}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    config = mod.get_config("tiny")
+    config.data.update(SMALL)
+    config.train.steps = steps
+    config.train.log_every = 1
+    config.train.checkpoint_every = 2
+    config.train.update(train_overrides)
+    return config
+
+
+def _latest(workdir):
+    mgr = checkpoint.manager(workdir, 3, None)
+    step = mgr.latest_step()
+    mgr.close()
+    return step
+
+
+def _restore(workdir):
+    from cronus_jax.train.loop import setup
+
+    config = _config()
+    s = setup(config)
+    mgr = checkpoint.manager(workdir, 3, None)
+    step, state = checkpoint.restore_state(mgr, s.abstract_state)
+    mgr.close()
+    return step, state
+
+
+def _assert_trees_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture(scope="module")
+def four_steps(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("straight")
+    metrics = train(_config(steps=4), workdir, progress=False)
+    return workdir, metrics
+
+
+def test_resume_equals_an_uninterrupted_run_bit_for_bit(four_steps, tmp_path):
+    straight, metrics = four_steps
+    assert metrics["step"] == 4 and np.isfinite(metrics["loss"])
+    train(_config(steps=2), tmp_path, progress=False)  # "stopped" after 2 steps
+    assert _latest(tmp_path) == 2
+    train(_config(steps=4), tmp_path, progress=False)  # resumed to 4
+    step_a, a = _restore(straight)
+    step_b, b = _restore(tmp_path)
+    assert step_a == step_b == 4 and int(a.step) == int(b.step) == 4
+    _assert_trees_equal(a.params, b.params)
+    _assert_trees_equal(a.opt_state, b.opt_state)
+
+
+def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
+    from cronus_jax.data.synthetic import SyntheticDemos, SyntheticSpec
+
+    demos = SyntheticDemos(SyntheticSpec(episodes=4, episode_length=6, prompt_length=96))
+
+    class Poisoned:
+        def batch(self, step, size):
+            b = demos.post_train_batch(step, size)
+            return b._replace(actions=b.actions * np.nan) if step == 2 else b
+
+    with pytest.raises(TrainingDiverged, match=r"training diverged at step 3: loss=nan.*last good checkpoint \(step 2\) is kept"):
+        train(_config(steps=6), tmp_path, source=Poisoned(), progress=False)
+    assert _latest(tmp_path) == 2
+    step, state = _restore(tmp_path)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state.params))
+
+
+def test_stage1_to_stage2_keeps_the_backbone_bit_identical(tmp_path, four_steps):
+    stage1 = tmp_path / "stage1"
+    train(_config("pretrain", steps=2), stage1, progress=False)
+    s1_params, assets = checkpoint.restore_params(stage1)
+    assert assets["config"]["stage"] == "pretrain"
+
+    stage2 = tmp_path / "stage2"
+    config = _config(steps=1)
+    config.init.checkpoint = str(stage1)
+    config.optim.lr = 0.0  # one step that changes nothing, so the saved params are the initial ones
+    train(config, stage2, progress=False)
+    s2_params, _ = checkpoint.restore_params(stage2)
+    _assert_trees_equal(s1_params["params"]["backbone"], s2_params["params"]["backbone"])
+    # the decoder is not stage 1's (different frame count: stage 1 has one frame, stage 2 four)
+    assert s1_params["params"]["uncondition"].shape != s2_params["params"]["uncondition"].shape
+
+
+def _env():
+    env = dict(os.environ)
+    env["JAX_PLATFORMS"] = "cpu"
+    if "CRONUS_JAX_CACHE" in env:
+        env["JAX_COMPILATION_CACHE_DIR"] = env["CRONUS_JAX_CACHE"]
+    return env
+
+
+SHARDED_SCRIPT = r"""
+import os, sys, json
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+import jax, numpy as np
+jax.config.update("jax_default_matmul_precision", "highest")
+sys.path.insert(0, sys.argv[1])
+import importlib.util
+from cronus_jax.train.loop import setup, initial_state, make_source
+from cronus_jax.train.sharding import put_batch
+spec = importlib.util.spec_from_file_location("c", sys.argv[1] + "/configs/post_train.py")
+mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
+out = {}
+for name, (data, fsdp, devices) in {"single": (1, 1, jax.devices()[:1]), "sharded": (2, 4, jax.devices())}.items():
+    config = mod.get_config("tiny")
+    config.data.update(batch_size=8, episodes=4, episode_length=6)
+    config.train.mesh.data, config.train.mesh.fsdp = data, fsdp
+    s = setup(config, devices)
+    state = initial_state(s, config)
+    batch = put_batch(s.mesh, make_source(config, s.plan).batch(0, 8))
+    state, metrics = s.step_fn(state, batch)
+    sharded_leaves = sum(1 for x in jax.tree_util.tree_leaves(state.params) if not x.sharding.is_fully_replicated)
+    np.savez(sys.argv[2] + f"/{name}.npz", *[np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)])
+    out[name] = {"loss": float(metrics["loss"]), "devices": len(devices), "sharded_leaves": sharded_leaves}
+print(json.dumps(out))
+"""
+
+
+def test_step_on_eight_devices_with_data2_fsdp4_equals_one_device(tmp_path):
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED_SCRIPT)
+    out = subprocess.run([sys.executable, str(script), str(ROOT), str(tmp_path)], env=_env(), capture_output=True,
+                         text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["sharded"]["devices"] == 8 and result["sharded"]["sharded_leaves"] > 0
+    np.testing.assert_allclose(result["sharded"]["loss"], result["single"]["loss"], rtol=1e-5)
+    single, sharded = np.load(tmp_path / "single.npz"), np.load(tmp_path / "sharded.npz")
+    for key in single.files:
+        np.testing.assert_allclose(sharded[key], single[key], atol=1e-5, rtol=1e-5, err_msg=key)
+
+
+def test_sigterm_saves_a_restorable_checkpoint(tmp_path):
+    workdir = tmp_path / "run"
+    args = [sys.executable, "train.py", "--config", "configs/post_train.py:tiny", "--workdir", str(workdir),
+            "--noprogress", "--config.train.steps=1000", "--config.train.checkpoint_every=1000",
+            "--config.data.batch_size=2", "--config.data.episodes=4", "--config.data.episode_length=6"]
+    proc = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    tb = workdir / "tensorboard"
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:  # wait until training steps are running
+        if tb.is_dir() and any(tb.iterdir()):
+            time.sleep(3)
+            break
+        time.sleep(1)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stderr[-3000:]
+    step = json.loads(stdout.strip().splitlines()[-1])["step"]
+    assert 0 < step < 1000
+    assert _latest(workdir) == step
+    restored_step, state = _restore(workdir)
+    assert restored_step == step and int(state.step) == step
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c.update(stage="stage3"), r"stage='stage3'; expected one of"),
+    (lambda c: c.data.update(batch_size=0), r"data.batch_size=0 must be a positive multiple"),
+    (lambda c: c.train.update(precision="fp8"), r"train.precision='fp8'; expected one of"),
+    (lambda c: c.train.update(steps=0), r"train.steps=0 must be >= 1"),
+    (lambda c: c.init.update(parts=("vision",)), r"init.parts has 'vision'"),
+    (lambda c: c.init.update(checkpoint="/no/such/run"), r"init.checkpoint='/no/such/run' does not exist"),
+])
+def test_config_errors_are_reported_before_compiling(edit, message):
+    config = _config()
+    edit(config)
+    with pytest.raises(ConfigError, match=message):
+        plan(config)
+
+
+def test_train_cli_reports_a_bad_value_in_one_line(tmp_path):
+    out = subprocess.run([sys.executable, "train.py", "--config", "configs/post_train.py:tiny", "--workdir",
+                          str(tmp_path), "--config.optim.schedule=exponential"], cwd=ROOT, env=_env(),
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines()[-1] == (
+        "error: optim.schedule='exponential'; expected one of ('constant', 'linear', 'cosine').")
