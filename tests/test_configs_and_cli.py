@@ -95,15 +95,15 @@ def test_params_tool_reports_a_bad_override_in_one_line():
     assert out.stderr.strip().splitlines()[-1] == "error: model.llm.width=64 must be divisible by model.llm.heads=3."
 
 
-@pytest.mark.parametrize("script", ["train.py", "eval.py"])
-def test_unbuilt_entry_points_say_so_and_fail(script):
+@pytest.mark.parametrize("script", ["eval.py"])
+def test_unbuilt_eval_says_so_and_fails(script):
     out = _run(script)
     assert out.returncode == 2
     assert "not implemented yet" in out.stderr
 
 
-def test_readme_main_job_runs_end_to_end():
-    """The README's first command (after installation): the tiny model on generated frames."""
+def test_forward_tool_runs_the_whole_model_end_to_end():
+    """The tiny model once on generated frames: both losses, a gradient and three policy steps."""
     out = _run("-m", "cronus_jax.tools.forward", "--config", "configs/post_train.py:tiny")
     assert out.returncode == 0, out.stderr[-3000:]
     lines = dict(line.split(": ", 1) for line in out.stdout.strip().splitlines() if ": " in line)

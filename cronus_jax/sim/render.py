@@ -698,7 +698,6 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
         else:
             take = tk < best_t
             best_t, best_g = jnp.where(take, tk, best_t), jnp.where(take, gk, best_g)
-    best_t, best_g = lax.optimization_barrier((best_t, best_g))
     hit = best_t <= spec.zfar
     t = jnp.where(hit, best_t, 0.0)
     g = jnp.where(hit, best_g, 0)
@@ -706,9 +705,7 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
     # Everything per pixel about the winning geom comes from one gather of a packed table.
     static = _static_table(spec)  # (N, S) numpy
     table = jnp.concatenate([o_l, B.reshape(-1, 9), gmat.reshape(-1, 9), jnp.asarray(static)], axis=1)
-    # optimization_barrier: materialise intermediates that many later ops read, so that XLA does
-    # not re-evaluate them inside every consumer fusion (3x-10x slower on CPU otherwise).
-    G = lax.optimization_barrier(jnp.take(table, g, axis=0))  # (H, W, 21 + S)
+    G = jnp.take(table, g, axis=0)  # (H, W, 21 + S)
     col = lambda i: G[..., i]
     ol_g = tuple(col(k) for k in range(3))
     B_g = lambda i, j: col(3 + 3 * i + j)
@@ -727,22 +724,16 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
     facing = _dot(nw, dw) > 0  # seen from inside / behind: face the viewer
     nw = tuple(jnp.where(facing, -c, c) for c in nw)
 
-    # Albedo, with procedural checker textures.
-    albedo = rgb_g
-    if any(tx is not None for tx in spec.geom_textures):
-        tex_on = col(S0 + 8) > 0
-        c1 = tuple(col(S0 + 9 + k) for k in range(3))
-        c2 = tuple(col(S0 + 12 + k) for k in range(3))
+    # Checker parity (0/1) of the hit point; the albedo is picked after the light sum below.
+    has_tex = any(tx is not None for tx in spec.geom_textures)
+    if has_tex:
         cells = [jnp.floor((q[k] - col(S0 + 18 + k)) / col(S0 + 15 + k)).astype(jnp.int32) for k in range(3)]
         idx_sum = cells[0] + cells[1] + jnp.where(col(S0 + 21) > 0, cells[2], 0)
-        odd = (idx_sum & 1) == 1
-        albedo = tuple(jnp.where(tex_on, jnp.where(odd, c1[k], c2[k]), albedo[k]) for k in range(3))
-
-    nw, albedo, t = lax.optimization_barrier((nw, albedo, t))
+        odd = (idx_sum & 1).astype(f32)
 
     # Shading: ambient + emission + sum over lights of diffuse * max(n.L, 0) [* spot * atten * shadow].
     Pw = tuple(cam_pos[k] + t * dw[k] for k in range(3))
-    light_sum = [jnp.zeros((H, W), f32)] * 3
+    terms, coefs = [jnp.ones((H, W), f32), emission], [spec.ambient, (1.0, 1.0, 1.0)]
     for lt in spec.lights:
         if lt.kind == "headlight":
             Lw = (Rc[0, 2], Rc[1, 2], Rc[2, 2])  # towards the camera (+z), i.e. against the view
@@ -768,13 +759,29 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
                 tmax, Ls = jnp.ones((H, W), f32), tuple(lt.position[k] - Pw[k] for k in range(3))
             occ = _occluded(groups, gpos, gmat, sizes, Pw, Ls, tmax, g)
             lam = jnp.where(occ, 0.0, lam)
-        light_sum = [light_sum[k] + lam * lt.diffuse[k] for k in range(3)]
-    rgb = []
-    for k in range(3):
-        c = albedo[k] * (spec.ambient[k] + emission + light_sum[k])
-        c = jnp.where(hit, c, spec.background[k])
-        rgb.append(jnp.round(jnp.clip(c, 0.0, 1.0) * 255.0).astype(jnp.uint8))
-    rgb = jnp.stack(rgb, axis=-1)
+        terms.append(lam)
+        coefs.append(lt.diffuse)
+    # intensity = ambient + emission + sum_l diffuse_l * lam_l, as one small matmul (exact at
+    # HIGHEST precision) that also carries the checker parity through. Besides being the natural
+    # form, the matmul makes XLA:CPU materialise the per-pixel normal/light/texture results instead
+    # of re-evaluating them inside each colour channel's fusion (3-5x slower otherwise).
+    coefs = [list(c) + [0.0] for c in coefs]
+    if has_tex:
+        terms.append(odd)
+        coefs.append([0.0, 0.0, 0.0, 1.0])
+    mixed = jnp.einsum(
+        "hwl,lc->hwc", jnp.stack(terms, axis=-1), jnp.asarray(coefs, f32), precision=lax.Precision.HIGHEST
+    )
+    intensity = mixed[..., :3]
+    albedo = jnp.stack(rgb_g, axis=-1)
+    if has_tex:
+        c1 = jnp.stack([col(S0 + 9 + k) for k in range(3)], axis=-1)
+        c2 = jnp.stack([col(S0 + 12 + k) for k in range(3)], axis=-1)
+        tex_rgb = jnp.where(mixed[..., 3:] > 0.5, c1, c2)
+        albedo = jnp.where((col(S0 + 8) > 0)[..., None], tex_rgb, albedo)
+    colour = albedo * intensity
+    colour = jnp.where(hit[..., None], colour, jnp.asarray(spec.background, f32))
+    rgb = jnp.round(jnp.clip(colour, 0.0, 1.0) * 255.0).astype(jnp.uint8)
     depth = jnp.where(hit, best_t, spec.background_depth).astype(f32)
     seg = jnp.where(hit, jnp.asarray(ids)[g], -1).astype(jnp.int32)
     return dict(rgb=rgb, depth=depth, segmentation=seg)

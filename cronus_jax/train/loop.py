@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 import signal
 import time
@@ -235,6 +236,8 @@ def _train(config: Any, workdir: Path, source: BatchSource | None, progress: boo
             for key, value in values.items():
                 writer.add_scalar(f"train/{key}", value, done)
             writer.flush()
+            with open(workdir / "metrics.jsonl", "a") as f:  # the same numbers, for scripts and plots
+                f.write(json.dumps(last) + "\n")
             bar.set_postfix(loss=f"{values['loss']:.4f}")
         if should_save:
             checkpoint.save(mgr, done, state, assets)
