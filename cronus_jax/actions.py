@@ -1,4 +1,5 @@
-"""Action tokenizer for stage 1 (OpenVLA's 256-bin mapping onto the last vocabulary ids)."""
+"""Actions: the stage-1 tokenizer (OpenVLA's 256 bins on the last vocabulary ids), the adaptive ensemble
+over recent chunks, and unnormalisation with dataset statistics."""
 
 from __future__ import annotations
 
@@ -44,3 +45,46 @@ class ActionTokenizer(NamedTuple):
 
     def is_action_token(self, token_ids: jax.Array) -> jax.Array:
         return (token_ids >= self.first_id) & (token_ids < self.vocab_end)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Inference: the adaptive ensemble over recent chunks, and unnormalisation
+
+
+class EnsembleState(NamedTuple):
+    chunks: jax.Array  # (B, h, K, A): the chunks predicted 0..h-1 steps ago, newest first
+    count: jax.Array  # (B,) how many of them are real
+
+
+def ensemble_init(batch: int, horizon: int, chunk_length: int, action_dim: int) -> EnsembleState:
+    return EnsembleState(jnp.zeros((batch, horizon, chunk_length, action_dim), jnp.float32),
+                         jnp.zeros((batch,), jnp.int32))
+
+
+def ensemble_reset(state: EnsembleState, done: jax.Array) -> EnsembleState:
+    return state._replace(count=jnp.where(done, 0, state.count))
+
+
+def ensemble_step(state: EnsembleState, chunk: jax.Array, alpha: float = 0.1
+                  ) -> tuple[jax.Array, EnsembleState]:
+    """Push this step's chunk (B, K, A); return the executed action (B, A): each stored chunk's action for
+    the current step (a chunk made i steps ago contributes its i-th action), weighted by
+    softmax(alpha * cosine(prediction, newest prediction))."""
+    h = state.chunks.shape[1]
+    chunks = jnp.concatenate([chunk[:, None].astype(jnp.float32), state.chunks[:, :-1]], axis=1)
+    count = jnp.minimum(state.count + 1, h)
+    age = jnp.arange(h)
+    preds = chunks[:, age, jnp.minimum(age, chunk.shape[1] - 1)]  # (B, h, A)
+    newest = preds[:, :1]
+    cosine = jnp.sum(preds * newest, -1) / (jnp.linalg.norm(preds, axis=-1) * jnp.linalg.norm(newest, axis=-1) + 1e-7)
+    logits = jnp.where(age[None] < count[:, None], alpha * cosine, -jnp.inf)
+    weights = jax.nn.softmax(logits, axis=-1)
+    return jnp.sum(weights[..., None] * preds, axis=1), EnsembleState(chunks, count)
+
+
+def unnormalize(actions: jax.Array, q01: jax.Array, q99: jax.Array, mask: jax.Array) -> jax.Array:
+    """The release's rule: clip to [-1, 1]; masked dims map back to [q01, q99]; unmasked ones (the
+    gripper) are binarised at 0.5 to {0, 1}."""
+    a = jnp.clip(actions, -1.0, 1.0)
+    scaled = 0.5 * (a + 1.0) * (q99 - q01) + q01
+    return jnp.where(mask, scaled, jnp.where(a > 0.5, 1.0, 0.0))

@@ -215,6 +215,7 @@ class RenderSpec:
     shadows: bool = False
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     background_depth: float = 0.0
+    geom_chunk: int = 8
 
     @classmethod
     def from_model(
@@ -235,6 +236,7 @@ class RenderSpec:
         background_depth: float | None = None,
         data=None,
         unsupported: str = "warn",
+        geom_chunk: int = 8,
     ) -> "RenderSpec":
         """Builds the spec on the host from a ``mujoco.MjModel``.
 
@@ -258,6 +260,8 @@ class RenderSpec:
             model's ``qpos0`` pose.
           unsupported: what to do with rendered geoms of unsupported type (mesh, hfield, sdf):
             'warn' (skip with a warning), 'raise' or 'ignore' (skip silently).
+          geom_chunk: geoms tested per step of the primary pass (memory is O(H * W * geom_chunk)
+            per image; more geoms of one type run as a lax.scan over chunks).
         """
         import mujoco
 
@@ -401,6 +405,7 @@ class RenderSpec:
             shadows=bool(shadows),
             background=_f3(background),
             background_depth=float(zfar if background_depth is None else background_depth),
+            geom_chunk=int(geom_chunk),
         )
 
 
@@ -576,9 +581,13 @@ def ray_geom(geom_type: int, size, pos, mat, pnt, vec):
 # Rendering.
 
 
-def _closest(t, idx_offset):
-    """Min over the last axis of t and its argmin (first on ties), with an index offset."""
-    iota = lax.broadcasted_iota(jnp.int32, t.shape, t.ndim - 1) + idx_offset
+def _closest(t, ids, axis=-1):
+    """Min over the last axis of t, and the matching entry of ids (the smaller id on ties).
+
+    Written as one variadic reduce: its result is a real buffer, so the intersection tests feeding
+    it are evaluated once per pixel rather than re-fused into every later consumer.
+    """
+    ids = jnp.broadcast_to(ids, t.shape).astype(jnp.int32)
 
     def comp(a, b):
         ta, ia = a
@@ -586,7 +595,8 @@ def _closest(t, idx_offset):
         take_a = (ta < tb) | ((ta == tb) & (ia < ib))
         return jnp.where(take_a, ta, tb), jnp.where(take_a, ia, ib)
 
-    return lax.reduce((t, iota), (jnp.array(jnp.inf, t.dtype), jnp.array(0, jnp.int32)), comp, (t.ndim - 1,))
+    axis = axis % t.ndim
+    return lax.reduce((t, ids), (jnp.array(jnp.inf, t.dtype), jnp.array(0, jnp.int32)), comp, (axis,))
 
 
 def _groups(spec: RenderSpec):
@@ -606,12 +616,43 @@ def _size_comps(spec: RenderSpec, idx):
     return tuple(jnp.asarray(s[:, k]) for k in range(3))
 
 
-def _local_rays(o_l, B, idx, x, y):
-    """Per-geom local origin comps (n,) and direction comps (H, W, n) for camera rays (x, y, -1)."""
-    Bi = B[idx]  # (n, 3, 3): local <- camera
-    p = tuple(o_l[idx, k] for k in range(3))
-    v = tuple(Bi[:, k, 0] * x[None, :, None] + Bi[:, k, 1] * y[:, None, None] - Bi[:, k, 2] for k in range(3))
-    return p, v
+def _primary(spec: RenderSpec, groups, sizes, o_l, B, x, y):
+    """Closest hit (t, rendered-geom index) per pixel over all geoms, for camera rays (x, y, -1).
+
+    Geoms are tested type by type, ``spec.geom_chunk`` at a time: each step works on (H, W, chunk)
+    arrays and folds them into the running (H, W) minimum, so memory stays O(H * W * chunk) for any
+    number of geoms (and the working set stays in cache on CPU). Larger groups run as a lax.scan.
+    """
+    H, W = y.shape[0], x.shape[0]
+    best = (jnp.full((H, W), jnp.inf, jnp.float32), jnp.zeros((H, W), jnp.int32))
+
+    def step(carry, params, gtype):
+        ol, Bi, ids, valid, sz = params  # (k, 3), (k, 3, 3), (k,), (k,), 3 x (k,)
+        # Geoms on the leading axis: the reduction over them then vectorises over image columns.
+        col = lambda a: a[:, None, None]
+        p = tuple(col(ol[:, k]) for k in range(3))
+        v = tuple(col(Bi[:, k, 0]) * x[None, None, :] + col(Bi[:, k, 1]) * y[None, :, None] - col(Bi[:, k, 2]) for k in range(3))
+        t = _HIT[gtype](tuple(col(c) for c in sz), p, v, spec.znear)  # (k, H, W)
+        t = jnp.where(col(valid), t, jnp.inf)
+        tk, gk = _closest(t, col(ids), axis=0)
+        bt, bg = carry
+        take = (tk < bt) | ((tk == bt) & (gk < bg))
+        return (jnp.where(take, tk, bt), jnp.where(take, gk, bg)), None
+
+    chunk = max(1, int(spec.geom_chunk))
+    for gtype, idx in groups:
+        n = len(idx)
+        n_pad = -(-n // chunk) * chunk if n > chunk else n
+        pad = np.concatenate([idx, np.full(n_pad - n, idx[-1])]).astype(np.int32)
+        valid = jnp.asarray(np.arange(n_pad) < n)
+        sz = tuple(c[np.concatenate([np.arange(n), np.full(n_pad - n, n - 1)]).astype(np.int32)] for c in sizes[gtype])
+        params = (o_l[pad], B[pad], jnp.asarray(pad), valid, sz)
+        if n_pad <= chunk:
+            best, _ = step(best, params, gtype)
+        else:
+            params = jax.tree.map(lambda a: a.reshape((n_pad // chunk, chunk) + a.shape[1:]), params)
+            best, _ = lax.scan(lambda c, prm, gtype=gtype: step(c, prm, gtype), best, params)
+    return best
 
 
 def _matT_vec(mat, w: Vec):
@@ -687,17 +728,7 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
 
     groups = _groups(spec)
     sizes = {t: _size_comps(spec, idx) for t, idx in groups}
-    best_t, best_g = None, None
-    for gtype, idx in groups:
-        p, v = _local_rays(o_l, B, idx, x, y)
-        t = _HIT[gtype](sizes[gtype], p, v, spec.znear)  # (H, W, n)
-        tk, ik = _closest(t, 0)
-        gk = jnp.asarray(idx, jnp.int32)[ik]
-        if best_t is None:
-            best_t, best_g = tk, gk
-        else:
-            take = tk < best_t
-            best_t, best_g = jnp.where(take, tk, best_t), jnp.where(take, gk, best_g)
+    best_t, best_g = _primary(spec, groups, sizes, o_l, B, x, y)
     hit = best_t <= spec.zfar
     t = jnp.where(hit, best_t, 0.0)
     g = jnp.where(hit, best_g, 0)

@@ -144,7 +144,7 @@ class _Preemption:
 
 def _assets(config: Any, p: Plan) -> dict[str, Any]:
     return {"config": config.to_dict(), "model": p.model_config.to_dict(),
-            "tokenizer": {"kind": "bytes"} if config.data.source == "synthetic" else {}, "statistics": {}}
+            "tokenizer": {"kind": "bytes"}, "prompt_format": "bytes", "statistics": {}}  # the synthetic source's
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ import orbax.checkpoint as ocp
 from cronus_jax.weights.files import read_json
 
 FORMAT, VERSION = "cronus_jax.weights", 1
-KINDS = ("cronus", "llm", "vit")
+KINDS = ("cronus", "llm", "vit", "bundle")  # bundle: an exported inference bundle
 
 
 def check_output_dir(out_dir: str | Path, force: bool) -> Path:
@@ -34,7 +34,7 @@ def check_output_dir(out_dir: str | Path, force: bool) -> Path:
 
 
 def save_converted(out_dir: str | Path, kind: str, model: dict[str, Any], params: Any, source: str, *,
-                   force: bool = False) -> Path:
+                   force: bool = False, extra: dict[str, Any] | None = None) -> Path:
     if kind not in KINDS:
         raise ValueError(f"kind={kind!r}; expected one of {KINDS}.")
     out = check_output_dir(out_dir, force)
@@ -44,7 +44,8 @@ def save_converted(out_dir: str | Path, kind: str, model: dict[str, Any], params
         checkpointer = ocp.StandardCheckpointer()
         checkpointer.save(staging / "params", params)
         checkpointer.wait_until_finished()  # the save is asynchronous: finish before the rename
-        meta = {"format": FORMAT, "version": VERSION, "kind": kind, "model": model, "source": source}
+        meta = {"format": FORMAT, "version": VERSION, "kind": kind, "model": model, "source": source,
+                **(extra or {})}
         (staging / "config.json").write_text(json.dumps(meta, indent=1))
         if out.exists():
             shutil.rmtree(out)

@@ -1,0 +1,97 @@
+"""Training-step benchmark: the jitted, donated post-training (or stage-1) step of a variant, fed from
+device arrays, at several per-device batch sizes.
+
+    python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
+
+Reports the median step time, samples/s, XLA's FLOP count of the step, MFU against the measured bf16
+matmul rate (and against the card's nominal dense bf16 peak, if given with --peak-tflops), and peak memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from inference import device_ceilings, timed  # noqa: E402
+
+from cronus_jax.model import cronus  # noqa: E402
+from cronus_jax.train.config import base_config  # noqa: E402
+from cronus_jax.train.loop import setup  # noqa: E402
+from cronus_jax.train.sharding import put_batch  # noqa: E402
+
+
+def synthetic_batch(stage: str, model, batch: int):
+    """Random device arrays in the layout of cronus.PostTrainBatch / PretrainBatch."""
+    s, t = model.image_size, 64
+    key = jax.random.key(0)
+    ids = jax.random.randint(key, (batch, t), 0, 1000)
+    mask = jnp.ones((batch, t), bool)
+    if stage == "pretrain":
+        target = jnp.zeros((batch, t), bool).at[:, -8:-1].set(True)
+        return cronus.PretrainBatch(jnp.zeros((batch, s, s, 3), jnp.uint8) + 100, ids, mask, target)
+    images = jax.random.randint(key, (batch, model.num_frames, s, s, 3), 0, 255).astype(jnp.uint8)
+    actions = jax.random.uniform(key, (batch, model.decoder.chunk_length, model.decoder.action_dim), minval=-1, maxval=1)
+    return cronus.PostTrainBatch(images, ids, mask, actions)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--variant", default="qwen05b")
+    parser.add_argument("--stage", default="post_train", choices=("pretrain", "post_train"))
+    parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
+    parser.add_argument("--iters", type=int, default=10)
+    parser.add_argument("--remat", action="store_true")
+    parser.add_argument("--peak-tflops", type=float, default=None)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    ceilings = device_ceilings()
+    print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
+    rows = []
+    for batch in args.batches:
+        config = base_config(args.stage, args.variant)
+        if args.stage == "pretrain":
+            config.model.num_past_frames = 0
+        config.data.batch_size = batch * jax.device_count()
+        config.train.remat = args.remat
+        try:
+            s = setup(config)
+            state = jax.jit(s.make_state, out_shardings=s.state_shardings)(None)
+            data = put_batch(s.mesh, jax.device_get(synthetic_batch(args.stage, s.plan.model_config, config.data.batch_size)))
+            compiled = s.step_fn.lower(state, data).compile()
+            cost = compiled.cost_analysis()
+            flops = float((cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")))
+            holder = {"state": state}
+
+            def step(d):
+                holder["state"], metrics = compiled(holder["state"], d)
+                return metrics["loss"]
+
+            times = timed(step, data, warmup=2, iters=args.iters)
+        except Exception as e:  # out of memory marks the largest batch that fits
+            print(json.dumps({"batch": batch, "error": type(e).__name__, "message": str(e)[:300]}), flush=True)
+            break
+        median = statistics.median(times)
+        row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "median_s": median,
+               "samples_per_s": config.data.batch_size / median, "flops": flops,
+               "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
+               "peak_memory_gib": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", float("nan")) / 2**30}
+        if args.peak_tflops:
+            row["mfu_nominal_peak"] = flops / median / (args.peak_tflops * 1e12)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        del state
+        holder.clear()
+    if args.out:
+        Path(args.out).write_text(json.dumps({"ceilings": ceilings, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

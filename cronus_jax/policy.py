@@ -1,0 +1,112 @@
+"""The policy a robot (or a simulator, or the server) calls: load a bundle, `reset()`, `step(image,
+instruction) -> action`.
+
+One compiled step per batch size: resize to the model's resolution, one backbone pass on the current
+frame, the FIFO of past features, DDIM with guidance, the adaptive ensemble over recent chunks, and
+unnormalisation with the bundle's dataset statistics (identity where the bundle has none). The history
+resets on `reset()` and whenever the instruction changes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cronus_jax import actions as act
+from cronus_jax import text
+from cronus_jax.model import cronus
+from cronus_jax.model.config import CronusConfig
+from cronus_jax.weights import store
+
+PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
+
+
+class Policy:
+    def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
+                 statistics: dict | None = None, *, horizon: int = 7, alpha: float = 0.1, seed: int = 0,
+                 dtype=jnp.bfloat16):
+        self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
+        self.model = cronus.CronusVLA(config, dtype)
+        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+        self.horizon, self.alpha = horizon, alpha
+        self.rng = jax.random.key(seed)
+        a = config.decoder.action_dim
+        stats = (statistics or {}).get("action")
+        if stats:
+            self._bounds = tuple(jnp.asarray(stats[k], jnp.float32) for k in ("q01", "q99")) + (
+                jnp.asarray(stats.get("mask", [True] * (a - 1) + [False]), bool),)
+        else:
+            self._bounds = None
+        self._step = jax.jit(self._pure_step)
+        self.reset()
+
+    @classmethod
+    def load(cls, bundle: str | Path, **kwargs) -> "Policy":
+        meta, params = store.load_converted(bundle)
+        if meta["kind"] not in ("bundle", "cronus"):
+            raise ValueError(f"{bundle} holds a converted {meta['kind']!r}; expected an exported bundle or a "
+                             "converted CronusVLA.")
+        tok_spec = meta.get("tokenizer", {"kind": "bytes"})
+        tokenizer = text.ByteTokenizer() if tok_spec.get("kind") == "bytes" else text.load_tokenizer(tok_spec["path"])
+        fmt = meta.get("prompt_format") or {"llama": "llama2", "qwen2": "qwen2"}.get(meta["model"]["llm"]["family"])
+        return cls(CronusConfig.from_dict(meta["model"]), params, tokenizer, fmt, meta.get("statistics"), **kwargs)
+
+    def reset(self, batch: int = 1) -> None:
+        c = self.config
+        self.batch = batch
+        self.fifo = cronus.fifo_init(batch, c, jnp.float32)
+        self.ensemble = act.ensemble_init(batch, self.horizon, c.decoder.chunk_length, c.decoder.action_dim)
+        self.instructions: list[str] | None = None
+        self.steps = 0
+
+    def _prompt(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        ids = [text.prompt_ids(i, self.tokenizer, self.prompt_format) for i in instructions]
+        length = -(-max(len(x) for x in ids) // PROMPT_BUCKET) * PROMPT_BUCKET
+        return text.pad_batch(ids, self.tokenizer.pad_id, length)
+
+    def _pure_step(self, params, fifo, ensemble, images, ids, mask, rng):
+        chunk, fifo = cronus.policy_step(self.model, params, fifo, images, ids, mask, rng)
+        action, ensemble = act.ensemble_step(ensemble, chunk, self.alpha)
+        if self._bounds is not None:
+            action = act.unnormalize(action, *self._bounds)
+        return action, chunk, fifo, ensemble
+
+    def prepare(self, images: np.ndarray) -> np.ndarray:
+        """(H, W, 3) or (B, H, W, 3) uint8 RGB at any size -> (B, S, S, 3) uint8 at the model's size."""
+        images = np.asarray(images)
+        if images.ndim == 3:
+            images = images[None]
+        if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+            raise ValueError(f"image has shape {images.shape} and dtype {images.dtype}; expected uint8 RGB "
+                             "(H, W, 3) or (B, H, W, 3).")
+        s = self.config.image_size
+        if images.shape[1:3] != (s, s):
+            images = np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in images])
+        return images
+
+    def step(self, image: np.ndarray, instruction: str | Sequence[str]) -> np.ndarray:
+        """-> the action to execute now, (A,) for one image or (B, A) for a batch."""
+        images = self.prepare(image)
+        single = np.asarray(image).ndim == 3
+        instructions = [instruction] * len(images) if isinstance(instruction, str) else list(instruction)
+        if len(instructions) != len(images):
+            raise ValueError(f"{len(images)} images but {len(instructions)} instructions; expected one each.")
+        if len(images) != self.batch:
+            self.reset(len(images))
+        if self.instructions is not None and instructions != self.instructions:
+            changed = jnp.asarray([a != b for a, b in zip(instructions, self.instructions)])
+            self.fifo = cronus.fifo_reset(self.fifo, changed)
+            self.ensemble = act.ensemble_reset(self.ensemble, changed)
+        self.instructions = instructions
+        ids, mask = self._prompt(instructions)
+        rng = jax.random.fold_in(self.rng, self.steps)
+        action, self.last_chunk, self.fifo, self.ensemble = self._step(
+            self.params, self.fifo, self.ensemble, jnp.asarray(images), jnp.asarray(ids), jnp.asarray(mask), rng)
+        self.steps += 1
+        action = np.asarray(action)
+        return action[0] if single else action

@@ -1,0 +1,101 @@
+"""Export -> bundle -> Policy, the adaptive ensemble, unnormalisation, and the localhost server."""
+
+import threading
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cronus_jax import actions as act
+from cronus_jax.policy import Policy
+from cronus_jax.serve import PolicyClient, make_server
+from cronus_jax.train.export import export
+from cronus_jax.weights import store
+
+
+def test_ensemble_matches_the_release_rule():
+    rng = np.random.default_rng(0)
+    chunks = rng.normal(size=(4, 1, 5, 3)).astype(np.float32)  # 4 steps of (B=1, K=5, A=3)
+    state = act.ensemble_init(1, 3, 5, 3)
+    for t in range(4):
+        action, state = act.ensemble_step(state, jnp.asarray(chunks[t]), alpha=0.1)
+    # at t=3 the horizon-3 window holds the chunks of t=3, 2, 1; each contributes its action for now
+    preds = np.stack([chunks[3][0, 0], chunks[2][0, 1], chunks[1][0, 2]])
+    cos = preds @ preds[0] / (np.linalg.norm(preds, axis=1) * np.linalg.norm(preds[0]))
+    w = np.exp(0.1 * cos) / np.exp(0.1 * cos).sum()
+    np.testing.assert_allclose(np.asarray(action)[0], (w[:, None] * preds).sum(0), rtol=1e-5, atol=1e-6)
+    first, _ = act.ensemble_step(act.ensemble_init(1, 3, 5, 3), jnp.asarray(chunks[0]))
+    np.testing.assert_allclose(np.asarray(first)[0], chunks[0][0, 0], rtol=1e-6)  # nothing stored: itself
+
+
+def test_unnormalize_follows_q01_q99_and_binarises_the_gripper():
+    q01, q99 = jnp.array([-0.1, 0.0, 1.0]), jnp.array([0.1, 2.0, 1.0])
+    mask = jnp.array([True, True, False])
+    out = act.unnormalize(jnp.array([[1.5, 0.0, 0.7], [-1.0, 0.5, 0.2]]), q01, q99, mask)
+    np.testing.assert_allclose(np.asarray(out), [[0.1, 1.0, 1.0], [-0.1, 1.5, 0.0]], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    from test_train import _config
+
+    from cronus_jax.train.loop import train
+
+    workdir = tmp_path_factory.mktemp("run")
+    train(_config(steps=1), workdir, progress=False)
+    out = export(workdir, tmp_path_factory.mktemp("bundles") / "tiny")
+    return out
+
+
+def test_export_writes_a_bf16_bundle(bundle):
+    meta, params = store.load_converted(bundle)
+    assert meta["kind"] == "bundle" and meta["tokenizer"] == {"kind": "bytes"} and meta["prompt_format"] == "bytes"
+    assert {str(np.asarray(x).dtype) for x in __import__("jax").tree_util.tree_leaves(params)} == {"bfloat16"}
+
+
+def _frames(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 255, (300, 400, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def test_policy_steps_and_resets_on_a_new_instruction(bundle):
+    policy = Policy.load(bundle)
+    frames = _frames(3)
+    a0 = policy.step(frames[0], "push the red block to the green square")
+    assert a0.shape == (7,) and np.all(np.isfinite(a0))
+    policy.step(frames[1], "push the red block to the green square")
+    assert int(policy.fifo.count[0]) == 2
+    policy.step(frames[2], "move the red block onto the green square")
+    assert int(policy.fifo.count[0]) == 1 and int(policy.ensemble.count[0]) == 1
+    with pytest.raises(ValueError, match=r"expected uint8 RGB"):
+        policy.step(frames[0].astype(np.float32), "push")
+
+
+def test_server_round_trip_equals_the_in_process_policy(bundle):
+    local, served = Policy.load(bundle), Policy.load(bundle)
+    server = make_server(served, port=0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        client = PolicyClient(port=server.server_address[1])
+        assert client.health()["status"] == "ok"
+        for frame in _frames(2, seed=1):
+            want = local.step(frame, "push the red block to the green square")
+            got, timing = client.act(frame, "push the red block to the green square")
+            np.testing.assert_array_equal(got.astype(np.float32), want.astype(np.float32))
+            assert timing["total"] >= timing["policy"] > 0
+
+        import http.client
+        conn = http.client.HTTPConnection("127.0.0.1", server.server_address[1], timeout=30)
+        conn.request("POST", "/act", body=b"\xc1 not msgpack")
+        resp = conn.getresponse()
+        assert resp.status == 400 and b"not valid msgpack" in resp.read()
+        bad = {"shape": [4, 4], "dtype": "uint8", "data": b"x" * 16}
+        status, reply = client._call("POST", "/act", {"image": bad, "instruction": "push"})
+        assert status == 400 and reply["error"].startswith("image shape [4, 4]")
+        with pytest.raises(RuntimeError, match=r"server error 400: image dtype 'float32'"):
+            client.act(np.zeros((8, 8, 3), np.float32), "push")
+        assert client.health()["status"] == "ok"  # still serving
+    finally:
+        server.shutdown()
+        server.server_close()
