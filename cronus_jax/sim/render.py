@@ -427,7 +427,7 @@ def _roots(a, b, c):
     disc = b * b - a * c
     ok = (disc >= 0) & (a > 0)
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    q = -(b + jnp.where(b >= 0, sq, -sq))  # no cancellation: |q| = |b| + sqrt(disc)
+    q = -(b + jnp.copysign(sq, b))  # no cancellation: |q| = |b| + sqrt(disc)
     r1 = q / jnp.where(ok, a, 1.0)
     r2 = jnp.where(q != 0, c / jnp.where(q != 0, q, 1.0), r1)
     t0, t1 = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
