@@ -422,15 +422,27 @@ def _first(tmin, *cands):
     return out
 
 
-def _roots(a, b, c):
-    """Real roots of a t^2 + 2 b t + c = 0 (a > 0), ascending; inf where there are none."""
-    disc = b * b - a * c
-    ok = (disc >= 0) & (a > 0)
+def _ball_roots(p, v, r2):
+    """Both ray parameters where |p + t v| = sqrt(r2) (p, v: tuples of 2 or 3 components).
+
+    Ascending, inf where the ray misses. The discriminant is taken from the ray's closest approach
+    to the centre, a * (r^2 - |p - (p.v / v.v) v|^2), rather than b^2 - a c: this keeps float32
+    accurate for rays that graze the surface (silhouettes), where b^2 and a c nearly cancel.
+    """
+    a = sum(vk * vk for vk in v)
+    b = sum(pk * vk for pk, vk in zip(p, v))
+    c = sum(pk * pk for pk in p) - r2
+    a_ok = a > 0
+    a_safe = jnp.where(a_ok, a, 1.0)
+    s = b / a_safe
+    l2 = sum((pk - s * vk) * (pk - s * vk) for pk, vk in zip(p, v))
+    disc = a * (r2 - l2)
+    ok = (disc >= 0) & a_ok
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     q = -(b + jnp.copysign(sq, b))  # no cancellation: |q| = |b| + sqrt(disc)
-    r1 = q / jnp.where(ok, a, 1.0)
-    r2 = jnp.where(q != 0, c / jnp.where(q != 0, q, 1.0), r1)
-    t0, t1 = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    r1 = q / a_safe
+    r2_ = jnp.where(q != 0, c / jnp.where(q != 0, q, 1.0), r1)
+    t0, t1 = jnp.minimum(r1, r2_), jnp.maximum(r1, r2_)
     return jnp.where(ok, t0, jnp.inf), jnp.where(ok, t1, jnp.inf), ok
 
 
@@ -449,34 +461,29 @@ def _hit_plane(size, p, v, tmin=0.0):
 
 def _hit_sphere(size, p, v, tmin=0.0):
     r = size[0]
-    t0, t1, ok = _roots(_dot(v, v), _dot(p, v), _dot(p, p) - r * r)
+    t0, t1, ok = _ball_roots(p, v, r * r)
     return _first(tmin, (t0, ok), (t1, ok))
 
 
 def _hit_ellipsoid(size, p, v, tmin=0.0):
     ps = tuple(p[k] / size[k] for k in range(3))
     vs = tuple(v[k] / size[k] for k in range(3))
-    t0, t1, ok = _roots(_dot(vs, vs), _dot(ps, vs), _dot(ps, ps) - 1.0)
+    t0, t1, ok = _ball_roots(ps, vs, 1.0)
     return _first(tmin, (t0, ok), (t1, ok))
 
 
 def _side(r, h, p, v):
     """Both crossings of the infinite cylinder x^2 + y^2 = r^2 that lie within |z| <= h."""
-    a = v[0] * v[0] + v[1] * v[1]
-    b = p[0] * v[0] + p[1] * v[1]
-    c = p[0] * p[0] + p[1] * p[1] - r * r
-    t0, t1, ok = _roots(a, b, c)
+    t0, t1, ok = _ball_roots(p[:2], v[:2], r * r)
     return [(t, ok & (jnp.abs(p[2] + t * v[2]) <= h)) for t in (t0, t1)]
 
 
 def _hit_capsule(size, p, v, tmin=0.0):
     r, h = size[0], size[1]
     cands = _side(r, h, p, v)
-    vv = _dot(v, v)
     for s in (1.0, -1.0):
         pz = p[2] - s * h
-        pc = (p[0], p[1], pz)
-        t0, t1, ok = _roots(vv, _dot(pc, v), _dot(pc, pc) - r * r)
+        t0, t1, ok = _ball_roots((p[0], p[1], pz), v, r * r)
         for t in (t0, t1):  # only the outer hemisphere of each end cap
             cands.append((t, ok & (s * (pz + t * v[2]) >= 0)))
     return _first(tmin, *cands)
@@ -640,6 +647,7 @@ def _primary(spec: RenderSpec, groups, sizes, o_l, B, x, y):
         return (jnp.where(take, tk, bt), jnp.where(take, gk, bg)), None
 
     chunk = max(1, int(spec.geom_chunk))
+    ts, gs = [], []
     for gtype, idx in groups:
         n = len(idx)
         n_pad = -(-n // chunk) * chunk if n > chunk else n
@@ -648,11 +656,33 @@ def _primary(spec: RenderSpec, groups, sizes, o_l, B, x, y):
         sz = tuple(c[np.concatenate([np.arange(n), np.full(n_pad - n, n - 1)]).astype(np.int32)] for c in sizes[gtype])
         params = (o_l[pad], B[pad], jnp.asarray(pad), valid, sz)
         if n_pad <= chunk:
-            best, _ = step(best, params, gtype)
+            (tk, gk), _ = step(best, params, gtype)
         else:
             params = jax.tree.map(lambda a: a.reshape((n_pad // chunk, chunk) + a.shape[1:]), params)
-            best, _ = lax.scan(lambda c, prm, gtype=gtype: step(c, prm, gtype), best, params)
-    return best
+            (tk, gk), _ = lax.scan(lambda c, prm, gtype=gtype: step(c, prm, gtype), best, params)
+        ts.append(tk)
+        gs.append(gk)
+    best_t, best_g = _closest(jnp.stack(ts, axis=-1), jnp.stack(gs, axis=-1), axis=-1)
+    return _materialize_hit(best_t, best_g)
+
+
+def _materialize_hit(t, g):
+    """Returns (t, g) unchanged, but on CPU routed through an identity matmul.
+
+    XLA:CPU drops optimization barriers before fusing and happily re-evaluates cheap element-wise
+    chains inside every consumer. Without a buffer here, the whole selection of the closest hit is
+    recomputed in each of the ~10 shading fusions and for each of the ~40 gathered geom parameters
+    (20x slower). A dot is never fused on CPU, so its input and output are real buffers. The
+    identity product at HIGHEST precision is exact (t is made finite first; g < 2^24).
+    """
+    big = jnp.float32(3e38)
+
+    def via_dot(t, g):
+        x = jnp.stack([jnp.where(t < big, t, big), g.astype(jnp.float32)], axis=-1)
+        y = jnp.einsum("...k,kj->...j", x, jnp.eye(2, dtype=jnp.float32), precision=lax.Precision.HIGHEST)
+        return jnp.where(y[..., 0] < big, y[..., 0], jnp.inf), jnp.round(y[..., 1]).astype(jnp.int32)
+
+    return lax.platform_dependent(t, g, cpu=via_dot, default=lambda t, g: (t, g))
 
 
 def _matT_vec(mat, w: Vec):
