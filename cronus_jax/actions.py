@@ -88,3 +88,11 @@ def unnormalize(actions: jax.Array, q01: jax.Array, q99: jax.Array, mask: jax.Ar
     a = jnp.clip(actions, -1.0, 1.0)
     scaled = 0.5 * (a + 1.0) * (q99 - q01) + q01
     return jnp.where(mask, scaled, jnp.where(a > 0.5, 1.0, 0.0))
+
+
+def normalize(actions: jax.Array, q01: jax.Array, q99: jax.Array, mask: jax.Array) -> jax.Array:
+    """BOUNDS_Q99, the inverse of `unnormalize` on masked dims: clip(2 (x - q01) / (q99 - q01 + 1e-8) - 1,
+    -1, 1); unmasked dims (the gripper) pass through unchanged."""
+    x = jnp.asarray(actions, jnp.float32)
+    scaled = jnp.clip(2.0 * (x - q01) / (q99 - q01 + 1e-8) - 1.0, -1.0, 1.0)
+    return jnp.where(mask, scaled, x)
