@@ -113,3 +113,11 @@ def test_forward_tool_runs_the_whole_model_end_to_end():
     steps = json.loads(lines["policy_steps"])
     assert [s["fifo_count"] for s in steps] == [1, 2, 3]
     assert all(s["action_chunk"] == [1, 16, 7] for s in steps)
+
+
+def test_runtime_imports_no_torch_transformers_or_timm():
+    code = ("import sys, cronus_jax.weights.convert, cronus_jax.policy, cronus_jax.serve, cronus_jax.train.loop; "
+            "print(sorted(m for m in ('torch', 'transformers', 'timm', 'diffusers') if m in sys.modules))")
+    out = _run("-c", code)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
