@@ -16,6 +16,7 @@ import functools
 import os
 import sys
 import time
+from typing import Any, NamedTuple
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -42,21 +43,45 @@ def posed_datas(model, batch: int, seed: int = 0):
     return out
 
 
-def stack_mjx(model, datas):
-    """mjx.put_data of each MjData, stacked on a leading batch axis."""
-    import jax
-    from mujoco import mjx
+class Poses(NamedTuple):
+    """The four MJX Data fields the renderer reads (for machines without mujoco.mjx)."""
 
-    ds = [mjx.put_data(model, d, impl="jax") for d in datas]
+    geom_xpos: Any
+    geom_xmat: Any
+    cam_xpos: Any
+    cam_xmat: Any
+
+
+def stack_mjx(model, datas):
+    """mjx.put_data of each MjData, stacked on a leading batch axis (or, where mujoco.mjx does not
+    import, the same four pose fields the renderer reads)."""
+    import jax
+
+    try:
+        from mujoco import mjx
+
+        ds = [mjx.put_data(model, d, impl="jax") for d in datas]
+    except Exception as e:  # noqa: BLE001 - mjx missing or incompatible with this jax
+        print(f"(mujoco.mjx unavailable here: {type(e).__name__}: {e}; timing on the pose fields alone)")
+        ds = [
+            Poses(
+                np.asarray(d.geom_xpos, np.float32),
+                np.asarray(d.geom_xmat, np.float32).reshape(-1, 3, 3),
+                np.asarray(d.cam_xpos, np.float32),
+                np.asarray(d.cam_xmat, np.float32).reshape(-1, 3, 3),
+            )
+            for d in datas
+        ]
     return jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *ds))
 
 
-def time_batches(model, batches, height, width, camera="cam0", repeats=10, shadows=False):
+def time_batches(model, batches, height, width, camera="cam0", repeats=10, shadows=False, geom_chunk=None):
     import jax
 
     from cronus_jax.sim.render import RenderSpec, render
 
-    spec = RenderSpec.from_model(model, camera, height, width, shadows=shadows)
+    kw = {} if geom_chunk is None else {"geom_chunk": geom_chunk}
+    spec = RenderSpec.from_model(model, camera, height, width, shadows=shadows, **kw)
     fn = jax.jit(jax.vmap(functools.partial(render, spec)))
     rows = []
     for b in batches:
@@ -72,15 +97,15 @@ def time_batches(model, batches, height, width, camera="cam0", repeats=10, shado
         med = float(np.median(ts)) * 1e3
         rows.append((b, compile_s, med, med / b))
         print(
-            f"batch {b:3d}  {height}x{width}  geoms {len(spec.geom_ids):3d}  shadows {int(shadows)}  "
+            f"batch {b:3d}  {height}x{width}  geoms {len(spec.geom_ids):3d}  chunk {spec.geom_chunk}  shadows {int(shadows)}  "
             f"first call {compile_s:6.2f} s  median {med:9.2f} ms  ({med / b:8.2f} ms/image)",
             flush=True,
         )
     return rows
 
 
-def depth_diff_image(ours, ref, seg_ours, seg_ref, max_m=0.01):
-    """Abs depth difference where both hit the same geom, 0..max_m as black..white; red where the
+def depth_diff_image(ours, ref, seg_ours, seg_ref, max_m=0.001):
+    """Abs depth difference where both hit the same geom, 0..max_m (1 mm) as black..white; red where the
     segmentations disagree; dark blue where both see background."""
     img = np.zeros(ours.shape + (3,), np.uint8)
     same = (seg_ours == seg_ref) & (seg_ref >= 0)
@@ -92,7 +117,7 @@ def depth_diff_image(ours, ref, seg_ours, seg_ref, max_m=0.01):
 
 
 def write_comparisons(out_dir: str, height=224, width=224):
-    """docs/render_compare_cam{0,1}.png: ours | MuJoCo | abs depth diff (0..1 cm)."""
+    """docs/render_compare_cam{0,1}.png: ours | MuJoCo | abs depth diff (0..1 mm)."""
     import cv2
     import jax
     import mujoco
@@ -130,6 +155,7 @@ def main(argv=None):
     ap.add_argument("--width", type=int, default=224)
     ap.add_argument("--clutter", type=int, default=0, help="extra random primitives (44 gives 50 rendered geoms)")
     ap.add_argument("--shadows", action="store_true")
+    ap.add_argument("--chunk", default="", help="comma-separated RenderSpec.geom_chunk values to time (default: the spec's)")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--png", metavar="DIR", help="also write the comparison PNGs into DIR (needs MuJoCo's GL renderer)")
     ap.add_argument("--no-time", action="store_true", help="skip the timings")
@@ -143,14 +169,16 @@ def main(argv=None):
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind} ({jax.default_backend()}), mujoco {mujoco.__version__}")
     if not args.no_time:
         model = mujoco.MjModel.from_xml_string(primitives_xml(clutter=args.clutter))
-        time_batches(
-            model,
-            [int(b) for b in args.batches.split(",")],
-            args.height,
-            args.width,
-            repeats=args.repeats,
-            shadows=args.shadows,
-        )
+        for chunk in [int(c) for c in args.chunk.split(",") if c] or [None]:
+            time_batches(
+                model,
+                [int(b) for b in args.batches.split(",")],
+                args.height,
+                args.width,
+                repeats=args.repeats,
+                shadows=args.shadows,
+                geom_chunk=chunk,
+            )
     if args.png:
         write_comparisons(args.png)
 

@@ -27,24 +27,33 @@ Conventions (these follow MuJoCo's own renderer and ``mj_ray``; see ``tests/test
   ``rgba`` (0.5 0.5 0.5 1). Geoms with alpha 0 are skipped. By default geom groups 0-2 are
   rendered, as in ``mjvOption``.
 * Textures: a material with a two-colour 2D texture (e.g. ``builtin="checker"``) becomes a
-  procedural :class:`Checker`, multiplied by the material's rgba. On planes it reproduces
-  MuJoCo's mapping: a cell is ``1/texrepeat`` metres with ``texuniform="true"`` and
-  ``2*size/(2*texrepeat)`` otherwise, anchored at the plane's (-x, -y) corner. A material whose
-  name starts with ``checker`` and has no texture gets a checker of its colour and half its
-  colour. ``textures={geom or material name: Checker(...) or None}`` overrides both.
+  procedural :class:`Checker`, multiplied by the material's rgba; other 2D textures give their
+  mean colour. On planes this reproduces MuJoCo's mapping (measured against ``mujoco.Renderer``):
+  a checker cell is ``1/texrepeat`` metres with ``texuniform="true"`` (one texture image spans
+  2/texrepeat metres) or an infinite plane, ``size/texrepeat`` otherwise, and cells are counted
+  from the plane's (-x, -y) corner (from its origin when infinite). On other geoms a 3D checker
+  of ``1/texrepeat`` cells stands in for MuJoCo's per-primitive mapping. A material whose name
+  starts with ``checker`` and has no texture gets a checker of its colour and half its colour.
+  ``textures={geom or material name: Checker(...) or None}`` overrides all of these.
 * Lights: directional, point and spot lights, plus the headlight (a directional light along the
   camera's view) when ``model.vis.headlight.active`` is on, with the lights' diffuse colours.
   Ambient light is the sum of the lights' and the headlight's ambient colours. Lights are static:
   MJX ``Data`` carries no light poses, so their poses come from ``mj_forward`` on the host when
   the spec is built. Specular and reflection terms are not modelled.
+
+Cost: the primary pass folds over the geoms, ``RenderSpec.geom_chunk`` at a time, into a running
+per-pixel minimum, so memory is O(H * W) per image for any number of geoms and the work is
+H * W * n_geoms small analytic tests. The winning geom is shaded once per pixel. Shadows add one
+any-hit pass per shadow-casting light.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
-from typing import Any, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -215,7 +224,7 @@ class RenderSpec:
     shadows: bool = False
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     background_depth: float = 0.0
-    geom_chunk: int = 8
+    geom_chunk: int = 4
 
     @classmethod
     def from_model(
@@ -236,7 +245,7 @@ class RenderSpec:
         background_depth: float | None = None,
         data=None,
         unsupported: str = "warn",
-        geom_chunk: int = 8,
+        geom_chunk: int = 4,
     ) -> "RenderSpec":
         """Builds the spec on the host from a ``mujoco.MjModel``.
 
@@ -250,7 +259,7 @@ class RenderSpec:
           lights: explicit lights; by default the model's active lights plus the headlight, or one
             top light (directional, straight down) if the model gives none.
           ambient: ambient colour (scalar or rgb); by default the sum of the model lights' and the
-            headlight's ambient colours.
+            headlight's ambient colours (0.3 with the fallback top light, 0.2 with explicit lights).
           diffuse: overrides every light's diffuse colour (scalar or rgb).
           headlight: force the headlight on/off; by default ``model.vis.headlight.active != 0``.
           shadows: cast one shadow ray per light per pixel (hard shadows; the headlight casts none).
@@ -588,92 +597,87 @@ def ray_geom(geom_type: int, size, pos, mat, pnt, vec):
 # Rendering.
 
 
-def _closest(t, ids, axis=-1):
-    """Min over the last axis of t, and the matching entry of ids (the smaller id on ties).
+def _fold_geoms(spec: RenderSpec, per_geom, init, body):
+    """Per geom type, folds ``carry = body(carry, gtype, params_j)`` from ``init`` over its geoms.
 
-    Written as one variadic reduce: its result is a real buffer, so the intersection tests feeding
-    it are evaluated once per pixel rather than re-fused into every later consumer.
+    Returns one final carry per geom type present. ``per_geom`` is a tuple of arrays with the
+    rendered geoms on the leading axis; ``params_j`` is geom j's slice of them followed by its
+    rendered-geom index, its size (3,) and ``valid`` (False for the padding of a last partial
+    chunk). ``spec.geom_chunk`` geoms are unrolled per step into one element-wise (fused,
+    vectorised) update of the (H, W) carry; a type with more geoms runs as a ``lax.scan`` over such
+    chunks, so memory stays O(H * W) per image for any number of geoms.
     """
-    ids = jnp.broadcast_to(ids, t.shape).astype(jnp.int32)
-
-    def comp(a, b):
-        ta, ia = a
-        tb, ib = b
-        take_a = (ta < tb) | ((ta == tb) & (ia < ib))
-        return jnp.where(take_a, ta, tb), jnp.where(take_a, ia, ib)
-
-    axis = axis % t.ndim
-    return lax.reduce((t, ids), (jnp.array(jnp.inf, t.dtype), jnp.array(0, jnp.int32)), comp, (axis,))
-
-
-def _groups(spec: RenderSpec):
-    """Static (type, indices into the rendered geom list) for each geom type present."""
-    out = []
-    types = np.asarray(spec.geom_types, dtype=np.int32)
-    for t in SUPPORTED_TYPES:
-        idx = np.nonzero(types == t)[0]
-        if len(idx):
-            out.append((t, idx))
-    return out
-
-
-def _size_comps(spec: RenderSpec, idx):
-    s = np.asarray(spec.geom_sizes, dtype=np.float32)[idx]
-    # Degenerate sizes (0) would divide by zero in ellipsoid / box tests; MuJoCo forbids them there.
-    return tuple(jnp.asarray(s[:, k]) for k in range(3))
-
-
-def _primary(spec: RenderSpec, groups, sizes, o_l, B, x, y):
-    """Closest hit (t, rendered-geom index) per pixel over all geoms, for camera rays (x, y, -1).
-
-    Geoms are tested type by type, ``spec.geom_chunk`` at a time: each step works on (H, W, chunk)
-    arrays and folds them into the running (H, W) minimum, so memory stays O(H * W * chunk) for any
-    number of geoms (and the working set stays in cache on CPU). Larger groups run as a lax.scan.
-    """
-    H, W = y.shape[0], x.shape[0]
-    best = (jnp.full((H, W), jnp.inf, jnp.float32), jnp.zeros((H, W), jnp.int32))
-
-    def step(carry, params, gtype):
-        ol, Bi, ids, valid, sz = params  # (k, 3), (k, 3, 3), (k,), (k,), 3 x (k,)
-        # Geoms on the leading axis: the reduction over them then vectorises over image columns.
-        col = lambda a: a[:, None, None]
-        p = tuple(col(ol[:, k]) for k in range(3))
-        v = tuple(col(Bi[:, k, 0]) * x[None, None, :] + col(Bi[:, k, 1]) * y[None, :, None] - col(Bi[:, k, 2]) for k in range(3))
-        t = _HIT[gtype](tuple(col(c) for c in sz), p, v, spec.znear)  # (k, H, W)
-        t = jnp.where(col(valid), t, jnp.inf)
-        tk, gk = _closest(t, col(ids), axis=0)
-        bt, bg = carry
-        take = (tk < bt) | ((tk == bt) & (gk < bg))
-        return (jnp.where(take, tk, bt), jnp.where(take, gk, bg)), None
-
     chunk = max(1, int(spec.geom_chunk))
-    ts, gs = [], []
-    for gtype, idx in groups:
+    types = np.asarray(spec.geom_types, dtype=np.int32)
+    sizes = np.asarray(spec.geom_sizes, dtype=np.float32)
+    results = []
+    for gtype in SUPPORTED_TYPES:
+        idx = np.nonzero(types == gtype)[0].astype(np.int32)
         n = len(idx)
+        if n == 0:
+            continue
         n_pad = -(-n // chunk) * chunk if n > chunk else n
-        pad = np.concatenate([idx, np.full(n_pad - n, idx[-1])]).astype(np.int32)
-        valid = jnp.asarray(np.arange(n_pad) < n)
-        sz = tuple(c[np.concatenate([np.arange(n), np.full(n_pad - n, n - 1)]).astype(np.int32)] for c in sizes[gtype])
-        params = (o_l[pad], B[pad], jnp.asarray(pad), valid, sz)
+        pad = np.concatenate([idx, np.full(n_pad - n, idx[-1], np.int32)])
+        params = tuple(a[pad] for a in per_geom) + (
+            jnp.asarray(pad),
+            jnp.asarray(sizes[pad]),
+            jnp.asarray(np.arange(n_pad) < n),
+        )
+
+        def step(c, prm, gtype=gtype):
+            for j in range(prm[0].shape[0]):
+                c = body(c, gtype, tuple(a[j] for a in prm))
+            return c, None
+
         if n_pad <= chunk:
-            (tk, gk), _ = step(best, params, gtype)
+            out, _ = step(init, params)
         else:
             params = jax.tree.map(lambda a: a.reshape((n_pad // chunk, chunk) + a.shape[1:]), params)
-            (tk, gk), _ = lax.scan(lambda c, prm, gtype=gtype: step(c, prm, gtype), best, params)
-        ts.append(tk)
-        gs.append(gk)
-    best_t, best_g = _closest(jnp.stack(ts, axis=-1), jnp.stack(gs, axis=-1), axis=-1)
-    return _materialize_hit(best_t, best_g)
+            out, _ = lax.scan(step, init, params)
+        results.append(out)
+    return results
+
+
+def _primary(spec: RenderSpec, o_l, B, x, y):
+    """Closest hit (t, rendered-geom index) per pixel over all geoms, for camera rays (x, y, -1)."""
+    H, W = y.shape[0], x.shape[0]
+
+    def body(carry, gtype, prm):
+        ol, Bj, gi, sz, valid = prm  # (3,), (3, 3), (), (3,), ()
+        bt, bg = carry
+        v = tuple(Bj[k, 0] * x[None, :] + Bj[k, 1] * y[:, None] - Bj[k, 2] for k in range(3))
+        t = _HIT[gtype]((sz[0], sz[1], sz[2]), (ol[0], ol[1], ol[2]), v, spec.znear)  # (H, W)
+        take = valid & ((t < bt) | ((t == bt) & (gi < bg)))  # ties: the lower index
+        return jnp.where(take, t, bt), jnp.where(take, gi, bg)
+
+    init = (jnp.full((H, W), jnp.inf, jnp.float32), jnp.zeros((H, W), jnp.int32))
+    per_type = _fold_geoms(spec, (o_l, B), init, body)
+    # The per-type minima are combined by one variadic reduce (measured faster on CPU than chaining
+    # the types through one carry, or merging them with selects).
+    ts = jnp.stack([r[0] for r in per_type], axis=-1)
+    gs = jnp.stack([r[1] for r in per_type], axis=-1)
+
+    def comp(a, b):
+        take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))
+        return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+
+    t, g = lax.reduce((ts, gs), (jnp.array(jnp.inf, ts.dtype), jnp.array(0, jnp.int32)), comp, (ts.ndim - 1,))
+    return _materialize_hit(t, g)
+
+
+# Platforms whose XLA fuses too eagerly without a buffer after the primary pass (see below).
+_DOT_BARRIER_PLATFORMS = ("cpu",)
 
 
 def _materialize_hit(t, g):
-    """Returns (t, g) unchanged, but on CPU routed through an identity matmul.
+    """Returns (t, g) unchanged; on CPU they are routed through an identity matmul.
 
-    XLA:CPU drops optimization barriers before fusing and happily re-evaluates cheap element-wise
-    chains inside every consumer. Without a buffer here, the whole selection of the closest hit is
-    recomputed in each of the ~10 shading fusions and for each of the ~40 gathered geom parameters
-    (20x slower). A dot is never fused on CPU, so its input and output are real buffers. The
-    identity product at HIGHEST precision is exact (t is made finite first; g < 2^24).
+    XLA:CPU drops optimization barriers before fusing and re-evaluates cheap element-wise chains
+    inside every consumer. Without a buffer here, the closest-hit selection (all the intersection
+    tests but their square roots and divisions) is recomputed in each shading fusion and for each
+    of the ~40 gathered geom parameters: 20-60x slower. A dot is never fused on CPU, so its input
+    and output are real buffers. The identity product at HIGHEST precision is exact (t is made
+    finite first; g < 2^24 is exact in float32).
     """
     big = jnp.float32(3e38)
 
@@ -682,7 +686,8 @@ def _materialize_hit(t, g):
         y = jnp.einsum("...k,kj->...j", x, jnp.eye(2, dtype=jnp.float32), precision=lax.Precision.HIGHEST)
         return jnp.where(y[..., 0] < big, y[..., 0], jnp.inf), jnp.round(y[..., 1]).astype(jnp.int32)
 
-    return lax.platform_dependent(t, g, cpu=via_dot, default=lambda t, g: (t, g))
+    branches = {p: via_dot for p in _DOT_BARRIER_PLATFORMS}
+    return lax.platform_dependent(t, g, **branches, default=lambda t, g: (t, g))
 
 
 def _matT_vec(mat, w: Vec):
@@ -694,18 +699,19 @@ def _mat_vec(mat, w: Vec):
     return tuple(mat[..., k, 0] * w[0] + mat[..., k, 1] * w[1] + mat[..., k, 2] * w[2] for k in range(3))
 
 
-def _occluded(groups, gpos, gmat, sizes, P: Vec, L: Vec, tmax, exclude):
-    """Any-hit test of rays P + t L, 0 < t < tmax (H, W), against all rendered geoms but `exclude`."""
-    occ = jnp.zeros(P[0].shape, bool)
-    for gtype, idx in groups:
-        pos, mat = gpos[idx], gmat[idx]  # (n, 3), (n, 3, 3)
-        d = tuple(P[k][..., None] - pos[:, k] for k in range(3))  # (H, W, n)
-        p = _matT_vec(mat, d)
-        v = _matT_vec(mat, tuple(c[..., None] for c in L))
-        t = _HIT[gtype](sizes[gtype], p, v, 0.0)
-        hit = (t < tmax[..., None]) & (jnp.asarray(idx, jnp.int32) != exclude[..., None])
-        occ = occ | jnp.any(hit, axis=-1)
-    return occ
+def _occluded(spec: RenderSpec, gpos, gmat, P: Vec, L: Vec, tmax, exclude):
+    """Any-hit test of the rays P + t L, 0 <= t < tmax (all (H, W)), against the rendered geoms
+    other than ``exclude`` (the geom the ray starts on: every primitive is convex, so it cannot
+    shadow itself, and skipping it avoids shadow acne without an offset)."""
+
+    def body(occ, gtype, prm):
+        pos, mat, gi, sz, valid = prm
+        p = _matT_vec(mat, tuple(P[k] - pos[k] for k in range(3)))
+        v = _matT_vec(mat, L)
+        t = _HIT[gtype]((sz[0], sz[1], sz[2]), p, v, 0.0)
+        return occ | (valid & (t < tmax) & (gi != exclude))
+
+    return functools.reduce(jnp.logical_or, _fold_geoms(spec, (gpos, gmat), jnp.zeros(P[0].shape, bool), body))
 
 
 def _static_table(spec: RenderSpec) -> np.ndarray:
@@ -756,9 +762,7 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
     o_l = jnp.stack(_matT_vec(gmat, tuple(cam_pos[k] - gpos[:, k] for k in range(3))), axis=-1)  # (N, 3)
     B = jnp.sum(gmat[:, :, :, None] * Rc[None, :, None, :], axis=1)  # (N, 3, 3), exact f32 (no matmul)
 
-    groups = _groups(spec)
-    sizes = {t: _size_comps(spec, idx) for t, idx in groups}
-    best_t, best_g = _primary(spec, groups, sizes, o_l, B, x, y)
+    best_t, best_g = _primary(spec, o_l, B, x, y)
     hit = best_t <= spec.zfar
     t = jnp.where(hit, best_t, 0.0)
     g = jnp.where(hit, best_g, 0)
@@ -818,7 +822,7 @@ def render(spec: RenderSpec, data) -> dict[str, jax.Array]:
                 tmax, Ls = jnp.full((H, W), jnp.inf, f32), tuple(jnp.broadcast_to(c, (H, W)) for c in Lw)
             else:
                 tmax, Ls = jnp.ones((H, W), f32), tuple(lt.position[k] - Pw[k] for k in range(3))
-            occ = _occluded(groups, gpos, gmat, sizes, Pw, Ls, tmax, g)
+            occ = _occluded(spec, gpos, gmat, Pw, Ls, tmax, g)
             lam = jnp.where(occ, 0.0, lam)
         terms.append(lam)
         coefs.append(lt.diffuse)

@@ -64,7 +64,7 @@ def primitives_xml(clutter: int = 0, seed: int = 0) -> str:
   <default><geom material="matte" contype="0" conaffinity="1"/></default>
   <worldbody>
     <light name="sun" directional="true" pos="0 0 3" dir="0.3 0.2 -1" diffuse="0.5 0.5 0.5" ambient="0.1 0.1 0.1"
-           specular="0 0 0" castshadow="false"/>
+           specular="0 0 0"/>
     <geom name="floor" type="plane" size="1.5 1.5 0.1" material="floor_mat" contype="1" conaffinity="0"/>
     <body name="box" pos="0.3 0.25 0.15" euler="0 0 30"><freejoint/>
       <geom name="box" type="box" size="0.1 0.15 0.12" rgba="0.2 0.55 0.9 1"/></body>
