@@ -244,5 +244,5 @@ def test_spec_errors_and_hashing(scene):
     )
     with pytest.warns(UserWarning, match="unsupported type"):
         RenderSpec.from_model(mesh, "c")
-    with pytest.raises(NotImplementedError, match="unsupported type"):
+    with pytest.raises(ValueError, match="unsupported type"):
         RenderSpec.from_model(mesh, "c", unsupported="raise")

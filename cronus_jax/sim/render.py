@@ -289,9 +289,9 @@ class RenderSpec:
                 raise ValueError(f"Camera id {cam_id} is out of range; the model has {model.ncam} camera(s).")
         proj = getattr(model, "cam_projection", None)
         if proj is not None and int(np.asarray(proj)[cam_id]) != 0:
-            raise NotImplementedError(f"Camera {cam_names[cam_id] or cam_id!r} is orthographic; only perspective cameras are supported.")
+            raise ValueError(f"Camera {cam_names[cam_id] or cam_id!r} is orthographic; only perspective cameras are supported.")
         if np.any(np.asarray(model.cam_sensorsize[cam_id]) > 0):
-            raise NotImplementedError(
+            raise ValueError(
                 f"Camera {cam_names[cam_id] or cam_id!r} uses sensorsize/focal intrinsics; only fovy cameras are supported."
             )
         if unsupported not in ("warn", "raise", "ignore"):
@@ -343,7 +343,7 @@ class RenderSpec:
         if skipped and unsupported != "ignore":
             msg = f"Geoms of unsupported type are not rendered: {', '.join(skipped)}."
             if unsupported == "raise":
-                raise NotImplementedError(msg)
+                raise ValueError(msg)
             warnings.warn(msg, stacklevel=2)
 
         # Lights.
