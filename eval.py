@@ -1,19 +1,25 @@
-"""Evaluation entry point: batched MJX rollouts of a policy over a task suite.
+"""Evaluation entry point: batched MJX rollouts of a policy over a task suite, or the SimplerEnv-OR benchmark.
 
     python eval.py --policy expert --suite widowx_bridge            # all 96 trials, scripted experts
     python eval.py --policy random --suite widowx_bridge --trials_per_task 4 --out runs/eval_random
+    python eval.py --checkpoint bundle/ --suite widowx_bridge --out runs/eval
+    python eval.py --checkpoint runs/tiny --benchmark simplerenv_or --out runs/or   # 25 settings x 96 trials
 
-Every trial of a batch runs in one jitted program (vmap over trials, lax.scan over control steps). It
-prints a per-task table of grasp and success rates; its last line is a JSON summary
-``{"<task>": {"success": rate, "grasp": rate, "trials": n}, ...}``. With ``--out`` it also writes
-``trials.json``, ``summary.json``, ``report.md`` and a plot. Learned policies (``--checkpoint``) and
-the SimplerEnv-OR benchmark are the evaluation issue's part and are refused with a message until then.
+`--checkpoint` takes an exported bundle, a converted official checkpoint or a training workdir. Every
+batch of trials runs as one jitted program (vmap over trials, lax.scan over control steps): render,
+disturb, policy step (FIFO, DDIM + guidance, ensemble or chunk), unnormalise, gripper post-processing,
+controller, physics, success check. It prints a per-task table; its last line is a JSON summary
+``{"<task>": {"success": rate, "grasp": rate, "trials": n}, ...}`` (for the benchmark also
+``"simplerenv_or"`` with the R-Score totals). ``--out`` writes trials.json, summary.json, report.md,
+plots, and ``--videos`` MP4/GIF files of the frames the policy saw.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
+from typing import Any
 
 import numpy as np
 from absl import flags
@@ -22,16 +28,30 @@ from cronus_jax.cli import run
 from cronus_jax.model.config import ConfigError
 
 POLICIES = ("expert", "random")
+BENCHMARKS = ("simplerenv_or",)
 
-flags.DEFINE_string("policy", "expert", f"one of {POLICIES}")
-flags.DEFINE_string("checkpoint", None, "a trained policy (exported bundle or training workdir)")
+flags.DEFINE_string("policy", "expert", f"baseline policy, one of {POLICIES} (ignored with --checkpoint)")
+flags.DEFINE_string("checkpoint", None, "a trained policy: exported bundle, converted checkpoint or training workdir")
 flags.DEFINE_string("suite", "widowx_bridge", "task suite")
-flags.DEFINE_integer("trials_per_task", 0, "run the first N trials of each task (0: all)")
+flags.DEFINE_string("benchmark", None, f"one of {BENCHMARKS}: clean + every disturbance setting over the suite")
+flags.DEFINE_string("settings", "all", "benchmark settings: 'all', 'clean', '<type>', '<type>:<ratio>', comma list")
+flags.DEFINE_list("tasks", [], "only these tasks of the suite (default: all)")
+flags.DEFINE_integer("max_steps", 0, "cut every episode to this many control steps (0: the suite's lengths; smoke runs)")
+flags.DEFINE_integer("trials_per_task", 0, "run the first N trials of each task (0: all; per setting for a benchmark)")
 flags.DEFINE_integer("batch_size", 24, "trials per compiled batch (0: all at once); on CPU, batches of 64 and\n"
                      "more of the Bridge rollout stalled inside XLA (jax 0.10.2), so the default is 24")
 flags.DEFINE_integer("seed", 0, "seed of every random draw (per trial: folded with the trial id)")
-flags.DEFINE_string("out", None, "directory for trials.json, summary.json, report.md and plots")
+flags.DEFINE_string("out", None, "directory for trials.json, summary.json, report.md, plots and videos")
 flags.DEFINE_bool("progress", True, "show a progress bar")
+flags.DEFINE_string("camera", None, "camera the policy sees (default: the suite's first)")
+flags.DEFINE_integer("sample_steps", 10, "DDIM steps")
+flags.DEFINE_float("guidance_scale", 1.5, "classifier-free guidance scale")
+flags.DEFINE_bool("release_guidance", False, "guide only the first action_dim chunk steps, as the official release")
+flags.DEFINE_enum("execution", "ensemble", ["ensemble", "chunk"], "adaptive ensemble, or execute chunks (LIBERO)")
+flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the Google robot)")
+flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
+flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
+flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
 FLAGS = flags.FLAGS
 
 
@@ -45,54 +65,165 @@ def select_trials(task_ids: np.ndarray, per_task: int) -> np.ndarray:
     return np.concatenate([ids[task_ids == t][:per_task] for t in np.unique(task_ids)])
 
 
+def plan_runs(env: Any, settings: list, per_task: int, tasks: list[str] | None = None) -> list[dict]:
+    """One run per (setting, task, episode): the env trial it replays and its benchmark identity. The
+    episode index counts a task's trials in suite order, so a trial id names the same scene everywhere."""
+    names = env.task.task_names
+    unknown = sorted(set(tasks or ()) - set(names))
+    if unknown:
+        raise ConfigError(f"--tasks: {', '.join(unknown)} not in the suite; expected some of {', '.join(names)}.")
+    task_ids = np.asarray(env.task.trials["task"])
+    env_ids = select_trials(task_ids, per_task)
+    runs = []
+    for setting in settings:
+        for t, name in enumerate(names):
+            if tasks and name not in tasks:
+                continue
+            of_task = [i for i in env_ids if task_ids[i] == t]
+            first = int(np.flatnonzero(task_ids == t)[0])
+            runs += [{"env_trial": int(i), "task": name, "setting": setting, "episode": int(i) - first} for i in of_task]
+    return runs
+
+
 def print_table(summary: dict) -> None:
     print(f"{'task':<24}{'trials':>8}{'grasp':>9}{'success':>9}")
     for name, row in summary.items():
+        if name == "simplerenv_or":
+            continue
         print(f"{name:<24}{row['trials']:>8}{100 * row['grasp']:>8.1f}%{100 * row['success']:>8.1f}%")
+    if "simplerenv_or" in summary:
+        o = summary["simplerenv_or"]
+        fmt = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+        print(f"SimplerEnv-OR: clean SR {fmt(o['clean_sr'])}%, disturbed SR {fmt(o['sr'])}%, "
+              f"R-Score {fmt(o['r_score'])}")
+
+
+def check_flags() -> None:
+    if FLAGS.policy not in POLICIES:
+        raise ConfigError(f"--policy={FLAGS.policy!r}; expected one of {POLICIES}.")
+    if FLAGS.benchmark is not None and FLAGS.benchmark not in BENCHMARKS:
+        raise ConfigError(f"--benchmark={FLAGS.benchmark!r}; expected one of {BENCHMARKS}.")
+    for name in ("batch_size", "horizon", "videos", "max_steps"):
+        if getattr(FLAGS, name) < 0:
+            raise ConfigError(f"--{name}={getattr(FLAGS, name)} must be >= 0.")
+    if FLAGS.videos and not FLAGS.out:
+        raise ConfigError("--videos needs --out, the directory the videos go to.")
+
+
+def build_policy(env_task: Any) -> tuple[Any, Any, str]:
+    """-> (ManipulationEnv, BatchPolicy, model name) for the flags' policy."""
+    from cronus_jax.sim import rollout
+    from cronus_jax.sim.env import ManipulationEnv
+
+    if not FLAGS.checkpoint:
+        env = ManipulationEnv(env_task, render_images=False)
+        policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
+        return env, policy, FLAGS.policy
+    from cronus_jax.evaluation import policy_loop
+
+    settings = policy_loop.InferenceSettings(
+        sample_steps=FLAGS.sample_steps, guidance_scale=FLAGS.guidance_scale, release_guidance=FLAGS.release_guidance,
+        execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps)
+    loaded = policy_loop.load_policy(FLAGS.checkpoint)
+    settings.check(loaded.config.decoder.chunk_length)
+    env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
+    return env, policy_loop.learned_policy(loaded, env, settings, FLAGS.camera), FLAGS.checkpoint
+
+
+def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, out: str) -> list[str]:
+    """Film chosen runs: the frames the policy received (disturbed ones included), or the camera for
+    baselines, which see no images."""
+    from cronus_jax.evaluation.report import write_video
+    from cronus_jax.sim import rollout
+    from cronus_jax.sim.env import ManipulationEnv
+
+    chosen = pick_video_runs(runs, FLAGS.videos)
+    if policy.record is None:
+        env = ManipulationEnv(env.task, render_images=True)
+        key = env.task.cameras[0]
+    else:
+        key = "delivered"
+    sub = None if extra is None else {k: _take(v, chosen) for k, v in extra.items()}
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]),
+                               record=(key,), extra=sub, max_steps=FLAGS.max_steps or None)
+    paths = []
+    for row, i in enumerate(chosen):
+        r = runs[i]
+        name = f"{r['task']}_{r['setting'].name}_{r['episode']}".replace("@", "_").replace(":", "-")
+        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), result[key].shape[1])
+        paths.append(str(write_video(result[key][row, :steps], f"{out}/videos/{name}.{FLAGS.video_format}",
+                                     fps=env.task.robot.control_hz)))
+    return paths
+
+
+def pick_video_runs(runs: list[dict], count: int) -> list[int]:
+    """The first run of each setting in turn (so a benchmark's videos show different disturbances)."""
+    firsts, seen = [], set()
+    for i, r in enumerate(runs):
+        if r["setting"] not in seen:
+            seen.add(r["setting"])
+            firsts.append(i)
+    rest = [i for i in range(len(runs)) if i not in firsts]
+    return (firsts + rest)[:count]
+
+
+def _take(tree: Any, rows: list[int]) -> Any:
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[np.asarray(rows)], tree)
 
 
 def main(argv: list[str]) -> None:
-    import json
-
+    from cronus_jax import robustness
+    from cronus_jax.evaluation.report import summary_line, write_report
     from cronus_jax.sim import rollout
-    from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import SUITES, make_task
 
-    if FLAGS.checkpoint:
-        raise ConfigError("--checkpoint: evaluating a trained policy is not wired into eval.py yet; "
-                          f"expected --policy in {POLICIES}.")
-    if FLAGS.policy not in POLICIES:
-        raise ConfigError(f"--policy={FLAGS.policy!r}; expected one of {POLICIES}.")
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)  # orbax logs every restore at INFO
+    check_flags()
     if FLAGS.suite not in SUITES:
         raise ConfigError(f"--suite={FLAGS.suite!r}; expected one of {SUITES}.")
-    if FLAGS.batch_size < 0:
-        raise ConfigError(f"--batch_size={FLAGS.batch_size} must be >= 0.")
-    env = ManipulationEnv(make_task(FLAGS.suite), render_images=False)
-    policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
-    ids = select_trials(np.asarray(env.task.trials["task"]), FLAGS.trials_per_task)
+    try:
+        settings = robustness.parse_settings(FLAGS.settings) if FLAGS.benchmark else [robustness.CLEAN]
+    except ValueError as e:
+        raise ConfigError(f"--settings={FLAGS.settings!r}: {e}") from None
+    env, policy, model_name = build_policy(make_task(FLAGS.suite))
+    runs = plan_runs(env, settings, FLAGS.trials_per_task, FLAGS.tasks)
+    extra = None
+    if FLAGS.benchmark:
+        trials = [robustness.Trial(r["task"], r["setting"], r["episode"]) for r in runs]
+        extra = {"disturbance": robustness.trial_configs(trials, FLAGS.seed)}
     bar = None
     if FLAGS.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(ids), desc=f"{FLAGS.policy} on {FLAGS.suite}", unit="trial", file=sys.stderr)
+        bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
+                   file=sys.stderr)
     start = time.time()
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or None, trial_ids=ids,
-                               progress=bar.update if bar else None)
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or None,
+                               trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
+                               progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None)
     if bar:
         bar.close()
-    summary = rollout.summarize(env, result)
-    print_table(summary)
-    print(f"{len(ids)} trials in {time.time() - start:.1f} s (including compilation)")
+    elapsed = time.time() - start
+    records = [robustness.TrialResult(
+        task=r["task"], trial_id=robustness.trial_id(r["task"], r["setting"], r["episode"]), setting=r["setting"],
+        success=bool(s), grasp=bool(g), episode=r["episode"],
+        parameters=robustness.trial_parameters(robustness.Trial(r["task"], r["setting"], r["episode"]), FLAGS.seed)
+        if FLAGS.benchmark else {})
+        for r, s, g in zip(runs, result["success"], result["grasp"])]
+    line = summary_line(records)
+    print_table(json.loads(line))
+    print(f"{len(runs)} trials in {elapsed:.1f} s (including compilation), {60 * len(runs) / elapsed:.1f} trials/min")
     if FLAGS.out:
-        from cronus_jax.evaluation.report import write_report
-        from cronus_jax.robustness.scores import TrialResult
-
-        records = [TrialResult(task=env.task.task_names[int(t)], trial_id=f"{FLAGS.suite}/{int(i)}",
-                               success=bool(s), grasp=bool(g), episode=int(i))
-                   for i, t, s, g in zip(result["trial_id"], result["task"], result["success"], result["grasp"])]
-        paths = write_report(records, FLAGS.out, title=f"{FLAGS.policy} on {FLAGS.suite}", model_name=FLAGS.policy)
-        print(f"wrote {', '.join(str(p) for p in paths)}")
-    print(json.dumps(summary))
+        title = f"{model_name} on {'SimplerEnv-OR (' + FLAGS.suite + ')' if FLAGS.benchmark else FLAGS.suite}"
+        paths = write_report(records, FLAGS.out, title=title, model_name=model_name)
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+        if FLAGS.videos:
+            print(f"wrote {', '.join(write_videos(env, policy, runs, extra, FLAGS.out))}")
+    print(line)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Inference benchmark: one CronusVLA control step (backbone on the current frame, modulator, DDIM with
-guidance, FIFO update) with random bf16 weights, against the device's physical floor.
+guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the device's physical floor.
 
     python bench/inference.py --variants qwen05b llama7b --batches 1 8 64 --out results.json
 
@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from cronus_jax import actions as act  # noqa: E402
+from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
@@ -94,16 +96,18 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
         ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, 1000)
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
         fifo = cronus.fifo_init(batch, config, jnp.bfloat16)
-        step = jax.jit(lambda p, f, x, i, m, r: cronus.policy_step(model, p, f, x, i, m, r))
-        compiled = step.lower(params, fifo, images, ids, mask, jax.random.key(3)).compile()
+        ensemble = act.ensemble_init(batch, 7, config.decoder.chunk_length, config.decoder.action_dim)
+        step = jax.jit(lambda p, f, e, x, i, m, r: policy.control_step(model, p, f, e, x, i, m, r),
+                       donate_argnums=(1, 2))
+        compiled = step.lower(params, fifo, ensemble, images, ids, mask, jax.random.key(3)).compile()
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         flops = float(cost.get("flops", float("nan")))
-        state = {"fifo": fifo}
+        state = {"fifo": fifo, "ensemble": ensemble}
 
         def run(p, x, i, m, r):
-            actions, state["fifo"] = compiled(p, state["fifo"], x, i, m, r)
-            return actions
+            action, _, state["fifo"], state["ensemble"] = compiled(p, state["fifo"], state["ensemble"], x, i, m, r)
+            return action
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         stats = jax.devices()[0].memory_stats() or {}

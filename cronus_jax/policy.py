@@ -26,6 +26,31 @@ from cronus_jax.weights import store
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
 
 
+def action_bounds(statistics: dict | None, action_dim: int) -> tuple[jax.Array, jax.Array, jax.Array] | None:
+    """(q01, q99, mask) of a bundle's action statistics, or None where it has none (identity)."""
+    stats = (statistics or {}).get("action")
+    if not stats:
+        return None
+    mask = stats.get("mask", [True] * (action_dim - 1) + [False])
+    return (jnp.asarray(stats["q01"], jnp.float32), jnp.asarray(stats["q99"], jnp.float32), jnp.asarray(mask, bool))
+
+
+def control_step(model: cronus.CronusVLA, params: Any, fifo: cronus.FeatureFifo, ensemble: act.EnsembleState,
+                 images: jax.Array, ids: jax.Array, mask: jax.Array, rng: jax.Array, *, alpha: float = 0.1,
+                 bounds: tuple | None = None, **sample_kwargs):
+    """One pure control step: backbone on the current frame + FIFO, DDIM with guidance, the adaptive
+    ensemble, unnormalisation -> (action (B, A), normalised chunk (B, K, A), fifo, ensemble)."""
+    chunk, fifo = cronus.policy_step(model, params, fifo, images, ids, mask, rng, **sample_kwargs)
+    action, ensemble = act.ensemble_step(ensemble, chunk, alpha)
+    if bounds is not None:
+        action = act.unnormalize(action, *bounds)
+    return action, chunk, fifo, ensemble
+
+
+def _tokenizer(spec: dict) -> Any:
+    return text.ByteTokenizer() if spec.get("kind") == "bytes" else text.load_tokenizer(spec["path"])
+
+
 class Policy:
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, horizon: int = 7, alpha: float = 0.1, seed: int = 0,
@@ -35,13 +60,7 @@ class Policy:
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.horizon, self.alpha = horizon, alpha
         self.rng = jax.random.key(seed)
-        a = config.decoder.action_dim
-        stats = (statistics or {}).get("action")
-        if stats:
-            self._bounds = tuple(jnp.asarray(stats[k], jnp.float32) for k in ("q01", "q99")) + (
-                jnp.asarray(stats.get("mask", [True] * (a - 1) + [False]), bool),)
-        else:
-            self._bounds = None
+        self.bounds = action_bounds(statistics, config.decoder.action_dim)
         self._step = jax.jit(self._pure_step)
         self.reset()
 
@@ -51,10 +70,19 @@ class Policy:
         if meta["kind"] not in ("bundle", "cronus"):
             raise ValueError(f"{bundle} holds a converted {meta['kind']!r}; expected an exported bundle or a "
                              "converted CronusVLA.")
-        tok_spec = meta.get("tokenizer", {"kind": "bytes"})
-        tokenizer = text.ByteTokenizer() if tok_spec.get("kind") == "bytes" else text.load_tokenizer(tok_spec["path"])
+        tokenizer = _tokenizer(meta.get("tokenizer", {"kind": "bytes"}))
         fmt = meta.get("prompt_format") or {"llama": "llama2", "qwen2": "qwen2"}.get(meta["model"]["llm"]["family"])
         return cls(CronusConfig.from_dict(meta["model"]), params, tokenizer, fmt, meta.get("statistics"), **kwargs)
+
+    @classmethod
+    def from_workdir(cls, workdir: str | Path, **kwargs) -> "Policy":
+        """The latest checkpoint of a training workdir, as `export` would bundle it (params kept as stored)."""
+        from cronus_jax.train import checkpoint
+
+        params, assets = checkpoint.restore_params(workdir)
+        tok_spec = assets.get("tokenizer", {"kind": "bytes"})
+        return cls(CronusConfig.from_dict(assets["model"]), params, _tokenizer(tok_spec),
+                   assets.get("prompt_format", "bytes"), assets.get("statistics"), **kwargs)
 
     def reset(self, batch: int = 1) -> None:
         c = self.config
@@ -70,11 +98,8 @@ class Policy:
         return text.pad_batch(ids, self.tokenizer.pad_id, length)
 
     def _pure_step(self, params, fifo, ensemble, images, ids, mask, rng):
-        chunk, fifo = cronus.policy_step(self.model, params, fifo, images, ids, mask, rng)
-        action, ensemble = act.ensemble_step(ensemble, chunk, self.alpha)
-        if self._bounds is not None:
-            action = act.unnormalize(action, *self._bounds)
-        return action, chunk, fifo, ensemble
+        return control_step(self.model, params, fifo, ensemble, images, ids, mask, rng, alpha=self.alpha,
+                            bounds=self.bounds)
 
     def prepare(self, images: np.ndarray) -> np.ndarray:
         """(H, W, 3) or (B, H, W, 3) uint8 RGB at any size -> (B, S, S, 3) uint8 at the model's size."""

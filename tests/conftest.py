@@ -20,3 +20,22 @@ def tiny_config():
     from cronus_jax.model.presets import model_preset
 
     return CronusConfig.from_dict(model_preset("tiny"))
+
+
+@pytest.fixture(scope="session")
+def tiny_workdir(tmp_path_factory):
+    """A one-step tiny training run (shared by the policy, server and evaluation tests)."""
+    from test_train import _config
+
+    from cronus_jax.train.loop import train
+
+    workdir = tmp_path_factory.mktemp("run")
+    train(_config(steps=1), workdir, progress=False)
+    return workdir
+
+
+@pytest.fixture(scope="session")
+def bundle(tiny_workdir, tmp_path_factory):
+    from cronus_jax.train.export import export
+
+    return export(tiny_workdir, tmp_path_factory.mktemp("bundles") / "tiny")

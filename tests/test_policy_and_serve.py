@@ -9,7 +9,6 @@ import pytest
 from cronus_jax import actions as act
 from cronus_jax.policy import Policy
 from cronus_jax.serve import PolicyClient, make_server
-from cronus_jax.train.export import export
 from cronus_jax.weights import store
 
 
@@ -33,18 +32,6 @@ def test_unnormalize_follows_q01_q99_and_binarises_the_gripper():
     mask = jnp.array([True, True, False])
     out = act.unnormalize(jnp.array([[1.5, 0.0, 0.7], [-1.0, 0.5, 0.2]]), q01, q99, mask)
     np.testing.assert_allclose(np.asarray(out), [[0.1, 1.0, 1.0], [-0.1, 1.5, 0.0]], atol=1e-6)
-
-
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    from test_train import _config
-
-    from cronus_jax.train.loop import train
-
-    workdir = tmp_path_factory.mktemp("run")
-    train(_config(steps=1), workdir, progress=False)
-    out = export(workdir, tmp_path_factory.mktemp("bundles") / "tiny")
-    return out
 
 
 def test_export_writes_a_bf16_bundle(bundle):

@@ -1,10 +1,13 @@
 """Batched rollouts: every trial of a batch in one jitted program (``vmap`` over trials, ``lax.scan`` over
 control steps); nothing returns to the host per step.
 
-A policy here is a pair of pure functions over a batch::
+A policy here is a pair of pure functions over a batch, plus the arrays it reads::
 
     init(batch_size) -> policy_state
-    step(policy_state, env_state, key) -> (actions (B, 7), policy_state)
+    step(params, policy_state, env_state, key) -> (actions (B, 7), policy_state)
+
+``params`` (a learned policy's weights; None for the baselines) enter the jitted rollout as an argument,
+never as constants folded into the program.
 
 ``env_state`` is the batched brax ``State`` (observations in ``obs``, flags in ``info``); scripted experts
 read privileged state through ``env.privileged``. ``expert_policy`` and ``random_policy`` are the
@@ -27,14 +30,16 @@ from cronus_jax.sim.env import ManipulationEnv
 @dataclasses.dataclass(frozen=True)
 class BatchPolicy:
     init: Callable[[int], Any]
-    step: Callable[[Any, Any, jax.Array], tuple[jax.Array, Any]]
+    step: Callable[[Any, Any, Any, jax.Array], tuple[jax.Array, Any]]
+    record: Callable[[Any], dict] | None = None  # policy state after a step -> arrays make_rollout may record
+    params: Any = None
 
 
 def expert_policy(env: ManipulationEnv) -> BatchPolicy:
     mode = env.controller.gripper_mode
     open_cmd, close_cmd = {"open_positive": (1.0, -1.0), "close_positive": (-1.0, 1.0)}.get(mode, (-1.0, 1.0))
 
-    def step(es, state, key):
+    def step(params, es, state, key):
         info = jax.vmap(env.privileged)(state)
         offset = env.task.robot.grasp_offset
         return jax.vmap(lambda i, e: experts.expert_step(i, e, offset, open_cmd, close_cmd))(info, es)
@@ -44,7 +49,7 @@ def expert_policy(env: ManipulationEnv) -> BatchPolicy:
 
 def random_policy(max_step: float = 0.03, max_turn: float = 0.1) -> BatchPolicy:
     """Uniform deltas within the expert's bounds and a random open/close command: the floor."""
-    def step(ps, state, key):
+    def step(params, ps, state, key):
         b = state.done.shape[0]
         k1, k2, k3 = jax.random.split(key, 3)
         xyz = jax.random.uniform(k1, (b, 3), minval=-max_step, maxval=max_step)
@@ -64,10 +69,11 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
     """A jitted ``run(trials, seed) -> result`` for a batch of trials (a pytree of (B, ...) arrays).
 
     ``result`` holds per-trial ``success`` and ``grasp`` (bool (B,)) and, per step, the arrays named in
-    ``record``: any of ``actions``, ``proprio``, ``placed``, ``grasped`` and the camera names.
+    ``record``: any of ``actions``, ``proprio``, ``placed``, ``grasped``, the camera names, and the names
+    the policy's own ``record`` gives (a learned policy's ``delivered`` frames).
     """
 
-    def run(trials: dict, seed: jax.Array) -> dict:
+    def run(trials: dict, seed: jax.Array, params: Any) -> dict:
         keys = trial_keys(seed, trials["trial_id"])
         state = jax.vmap(env.reset)(keys, trials)
         b = trials["trial_id"].shape[0]
@@ -75,8 +81,9 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
         def body(carry, t):
             state, ps = carry
             key = jax.random.fold_in(jax.random.PRNGKey(seed), t)
-            actions, ps = policy.step(ps, state, key)
-            out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"]}
+            actions, ps = policy.step(params, ps, state, key)
+            out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
+                   **(policy.record(ps) if policy.record else {})}
             state = jax.vmap(env.step)(state, actions)
             return (state, ps), {k: out[k] for k in record}
 
@@ -84,15 +91,20 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
         per_step = {k: jnp.swapaxes(v, 0, 1) for k, v in per_step.items()}  # (B, T, ...)
         return {"success": state.info["success"], "grasp": state.info["grasp"], **per_step}
 
-    return jax.jit(run)
+    compiled = jax.jit(run)
+    return lambda trials, seed: compiled(trials, seed, policy.params)
 
 
 def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_size: int | None = None,
-              trial_ids: np.ndarray | None = None, record: tuple[str, ...] = (), progress: Callable | None = None
-              ) -> dict[str, np.ndarray]:
-    """Runs the suite's trials (all, or `trial_ids`) in batches; returns per-trial numpy arrays."""
+              trial_ids: np.ndarray | None = None, record: tuple[str, ...] = (), progress: Callable | None = None,
+              extra: dict | None = None, max_steps: int | None = None) -> dict[str, np.ndarray]:
+    """Runs the suite's trials (all, or `trial_ids`, repeats allowed) in batches; returns per-trial numpy
+    arrays. `extra` adds per-run entries to each trial (a pytree of arrays with a leading axis aligned with
+    `trial_ids`, such as each run's ``"disturbance"``), which the policy reads from the env state.
+    `max_steps` cuts every episode short (smoke runs); success counts only what happened before."""
     ids = np.arange(env.num_trials) if trial_ids is None else np.asarray(trial_ids)
     steps = int(np.max(np.asarray(env.task.trials["episode_steps"])[ids]))
+    steps = min(steps, max_steps) if max_steps else steps
     batch_size = batch_size or len(ids)
     rollout = make_rollout(env, policy, steps, record)
     chunks = []
@@ -101,6 +113,9 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
         pad = batch_size - len(part)  # keep one compiled shape: pad the last batch with repeats
         padded = np.concatenate([part, np.repeat(part[-1:], pad)])
         trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[padded]), env.task.trials)
+        if extra:
+            rows = np.concatenate([np.arange(start, start + len(part)), np.full(pad, start + len(part) - 1)])
+            trials.update(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rows]), extra))
         out = jax.device_get(rollout(trials, jnp.int32(seed)))
         chunks.append({k: v[:len(part)] for k, v in out.items()})
         if progress is not None:

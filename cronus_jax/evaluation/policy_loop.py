@@ -1,0 +1,239 @@
+"""A trained CronusVLA in the rollout loop: a `rollout.BatchPolicy` whose step is pure and jittable, so a
+whole batch of trials runs as one program (vmap over trials, lax.scan over control steps).
+
+Per control step and trial: the camera image the env rendered, the trial's SimplerEnv-OR disturbance
+(none for clean trials), one backbone pass on the delivered frame with the FIFO of past features, DDIM
+with guidance, then either the adaptive ensemble over recent chunks or chunked execution, the
+unnormalisation of the checkpoint's statistics, and the robot's gripper post-processing. History (FIFO,
+ensemble, chunk, gripper, last delivered frame) resets where a trial's episode restarts (env step 0) or
+its instruction changes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cronus_jax import actions as act
+from cronus_jax import robustness
+from cronus_jax.model import cronus
+from cronus_jax.model.config import ConfigError
+from cronus_jax.policy import Policy
+from cronus_jax.sim.rollout import BatchPolicy
+
+EXECUTIONS = ("ensemble", "chunk")
+STICKY_REPEATS = 10  # Google robot: a gripper change is held for this many steps (SimplerEnv)
+DEFAULT_HORIZON = {"open_positive": 7, "relative": 2, "close_positive": 7}
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceSettings:
+    """How the policy acts in the loop; the defaults are the paper's evaluation settings."""
+
+    sample_steps: int = 10
+    guidance_scale: float = 1.5
+    release_guidance: bool = False  # guide only the first action_dim chunk steps, as the release does
+    execution: str = "ensemble"  # "ensemble" (SimplerEnv) or "chunk" (LIBERO: execute chunk_steps, then replan)
+    horizon: int | None = None  # ensemble horizon; None: 7 for WidowX, 2 for the Google robot
+    alpha: float = 0.1
+    chunk_steps: int = 8
+
+    def check(self, chunk_length: int) -> "InferenceSettings":
+        if self.execution not in EXECUTIONS:
+            raise ConfigError(f"execution={self.execution!r}; expected one of {EXECUTIONS}.")
+        if self.sample_steps < 1:
+            raise ConfigError(f"sample_steps={self.sample_steps} must be >= 1.")
+        if self.horizon is not None and self.horizon < 1:
+            raise ConfigError(f"horizon={self.horizon} must be >= 1.")
+        if not 1 <= self.chunk_steps <= chunk_length:
+            raise ConfigError(f"chunk_steps={self.chunk_steps} must be in [1, {chunk_length}] (the model's chunk).")
+        return self
+
+
+# ----------------------------------------------------------------------------------------------------
+# Gripper post-processing: dataset convention (1 = open, 0 = closed) -> the robot's command
+
+
+class GripperState(NamedTuple):
+    previous: jax.Array  # (B,) last dataset-convention gripper value
+    sticky: jax.Array  # (B,) the relative command being held
+    sticky_left: jax.Array  # (B,) int32 steps it is still held
+
+
+def gripper_init(batch: int) -> GripperState:
+    return GripperState(jnp.ones((batch,)), jnp.zeros((batch,)), jnp.zeros((batch,), jnp.int32))
+
+
+def gripper_command(mode: str, g: jax.Array, state: GripperState, first: jax.Array
+                    ) -> tuple[jax.Array, GripperState]:
+    """g (B,) in the dataset convention -> the robot's command (B,), per REFERENCE section 1.
+
+    WidowX: absolute, 2 (g > 0.5) - 1 (+1 open). Franka (LIBERO): absolute, +1 closes. Google robot:
+    relative, previous - current (+1 closes), and a change beyond 0.5 is repeated for 10 steps.
+    """
+    opened = (g > 0.5).astype(jnp.float32)
+    if mode == "open_positive":
+        return 2.0 * opened - 1.0, state._replace(previous=g)
+    if mode == "close_positive":
+        return 1.0 - 2.0 * opened, state._replace(previous=g)
+    relative = jnp.where(first, 0.0, state.previous - g)
+    start = (state.sticky_left == 0) & (jnp.abs(relative) > 0.5)
+    sticky = jnp.where(start, relative, state.sticky)
+    left = jnp.where(start, STICKY_REPEATS, state.sticky_left)
+    held = left > 0
+    command = jnp.where(held, sticky, relative)
+    return command, GripperState(g, sticky, jnp.where(held, left - 1, 0))
+
+
+# ----------------------------------------------------------------------------------------------------
+# The policy state carried through the rollout
+
+
+class LoopState(NamedTuple):
+    fifo: cronus.FeatureFifo
+    ensemble: act.EnsembleState
+    chunk: jax.Array  # (B, K, A) the chunk being executed (chunk execution)
+    chunk_age: jax.Array  # (B,) steps since it was planned
+    gripper: GripperState
+    frames: robustness.DisturbanceState
+    task: jax.Array  # (B,) the instruction id of the previous step (-1: none yet)
+
+
+def prompt_table(policy: Policy, instructions: tuple[str, ...]) -> tuple[jax.Array, jax.Array]:
+    """Token ids and masks of every instruction of a suite, (num_instructions, T)."""
+    ids, mask = policy._prompt(list(instructions))
+    return jnp.asarray(ids), jnp.asarray(mask, bool)
+
+
+def resize_frames(images: jax.Array, size: int) -> jax.Array:
+    """(B, H, W, 3) uint8 -> (B, size, size, 3) uint8; identity when already at size (the usual case:
+    eval renders at the model's resolution)."""
+    if images.shape[1:3] == (size, size):
+        return images
+    out = jax.image.resize(images.astype(jnp.float32), (images.shape[0], size, size, 3), "linear", antialias=True)
+    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+
+
+def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = InferenceSettings(),
+                   camera: str | None = None) -> BatchPolicy:
+    """The BatchPolicy of a loaded `Policy` on `env` (a ManipulationEnv rendering `camera`).
+
+    Trials may carry a `"disturbance"` entry (a `robustness.DisturbanceConfig` per trial); without it
+    every frame is delivered clean.
+    """
+    config = policy.config
+    k, a = config.decoder.chunk_length, config.decoder.action_dim
+    settings = settings.check(k)
+    camera = camera or env.task.cameras[0]
+    if camera not in env.task.cameras:
+        raise ConfigError(f"camera={camera!r}; expected one of the suite's cameras {env.task.cameras}.")
+    if not env.render_images:
+        raise ConfigError("the env renders no images; build ManipulationEnv(render_images=True) for a learned policy.")
+    mode = env.controller.gripper_mode
+    horizon = settings.horizon or DEFAULT_HORIZON[mode]
+    ids_table, mask_table = prompt_table(policy, env.task.instructions)
+    size = config.image_size
+    frame_shape = (env.image_size, env.image_size, 3)
+    sample_kwargs = dict(sample_steps=settings.sample_steps, guidance_scale=settings.guidance_scale,
+                         guided_steps=cronus.release_guided_steps(config) if settings.release_guidance else None)
+    model, bounds = policy.model, policy.bounds
+
+    def init(batch: int) -> LoopState:
+        return LoopState(fifo=cronus.fifo_init(batch, config, jnp.float32),
+                         ensemble=act.ensemble_init(batch, horizon, k, a),
+                         chunk=jnp.zeros((batch, k, a)), chunk_age=jnp.full((batch,), settings.chunk_steps, jnp.int32),
+                         gripper=gripper_init(batch), frames=robustness.init_state(frame_shape, batch),
+                         task=jnp.full((batch,), -1, jnp.int32))
+
+    def restart(ls: LoopState, new: jax.Array) -> LoopState:
+        """Forget every row's history where `new`."""
+        where = lambda fresh, old: jnp.where(new.reshape(new.shape + (1,) * (old.ndim - 1)), fresh, old)  # noqa: E731
+        fresh = init(new.shape[0])
+        return LoopState(fifo=cronus.fifo_reset(ls.fifo, new), ensemble=act.ensemble_reset(ls.ensemble, new),
+                         chunk=ls.chunk, chunk_age=where(fresh.chunk_age, ls.chunk_age),
+                         gripper=jax.tree_util.tree_map(where, fresh.gripper, ls.gripper),
+                         frames=jax.tree_util.tree_map(where, fresh.frames, ls.frames), task=ls.task)
+
+    def step(params: Any, ls: LoopState, state: Any, key: jax.Array) -> tuple[jax.Array, LoopState]:
+        ps = state.pipeline_state
+        task = state.info["task"].astype(jnp.int32)
+        t = ps.step
+        new = (t == 0) | (task != ls.task)
+        ls = restart(ls, new)
+        images = state.obs[camera]
+        disturbance = ps.trial.get("disturbance")
+        if disturbance is not None:
+            images, frames = jax.vmap(robustness.disturb)(images, disturbance, ls.frames, t)  # per-trial step
+        else:
+            frames = robustness.DisturbanceState(images, jnp.ones_like(ls.frames.has_frame))
+        images = resize_frames(images, size)
+        ids, mask = ids_table[task], mask_table[task]
+        if settings.execution == "ensemble":
+            action, _, fifo, ensemble = _ensemble_action(model, params, ls, images, ids, mask, key, settings.alpha,
+                                                         sample_kwargs)
+            chunk, age = ls.chunk, ls.chunk_age
+        else:
+            action, chunk, age, fifo = _chunk_action(model, params, ls, images, ids, mask, key, settings.chunk_steps,
+                                                     sample_kwargs)
+            ensemble = ls.ensemble
+        if bounds is not None:  # the gripper is never normalised: it stays in the dataset convention
+            action = act.unnormalize(action, *bounds)
+        grip, gripper = gripper_command(mode, action[:, -1], ls.gripper, t == 0)
+        action = jnp.concatenate([action[:, :-1], grip[:, None]], axis=-1)
+        return action, LoopState(fifo, ensemble, chunk, age, gripper, frames, task)
+
+    return BatchPolicy(init=init, step=step, record=lambda ls: {"delivered": ls.frames.last_frame},
+                       params=policy.params)
+
+
+def _ensemble_action(model, params, ls: LoopState, images, ids, mask, key, alpha, sample_kwargs):
+    chunk, fifo = cronus.policy_step(model, params, ls.fifo, images, ids, mask, key, **sample_kwargs)
+    action, ensemble = act.ensemble_step(ls.ensemble, chunk, alpha)
+    return action, chunk, fifo, ensemble
+
+
+def _chunk_action(model, params, ls: LoopState, images, ids, mask, key, chunk_steps: int, sample_kwargs):
+    """Execute `chunk_steps` actions of each chunk, then plan a new one. The model runs only on steps
+    where some row needs a new chunk (a real `cond`: rows usually replan together)."""
+    replan = ls.chunk_age >= chunk_steps
+
+    def plan(_):
+        chunk, fifo = cronus.policy_step(model, params, ls.fifo, images, ids, mask, key, **sample_kwargs)
+        keep = lambda n, o: jnp.where(replan.reshape(replan.shape + (1,) * (o.ndim - 1)), n, o)  # noqa: E731
+        return keep(chunk, ls.chunk), jax.tree_util.tree_map(keep, fifo, ls.fifo)
+
+    chunk, fifo = jax.lax.cond(jnp.any(replan), plan, lambda _: (ls.chunk, ls.fifo), None)
+    age = jnp.where(replan, 0, ls.chunk_age)
+    action = jnp.take_along_axis(chunk, age[:, None, None], axis=1)[:, 0]
+    return action, chunk, age + 1, fifo
+
+
+def load_policy(path: str, **kwargs) -> Policy:
+    """An exported bundle, a converted official checkpoint, or a training workdir -> Policy."""
+    from pathlib import Path
+
+    root = Path(path)
+    if not root.exists():
+        raise ConfigError(f"--checkpoint={path}: no such file or directory; expected an exported bundle, a "
+                          "converted checkpoint or a training workdir.")
+    if (root / "config.json").is_file():
+        return Policy.load(root, **kwargs)
+    if (root / "checkpoints").is_dir():
+        return Policy.from_workdir(root, **kwargs)
+    raise ConfigError(f"--checkpoint={path} holds neither config.json (a bundle or converted checkpoint) nor "
+                      "checkpoints/ (a training workdir).")
+
+
+def trial_disturbances(settings_per_trial: list, task_names: list[str], episodes: np.ndarray,
+                       base_seed: int = 0) -> robustness.DisturbanceConfig:
+    """The (N,) disturbance configuration of N benchmark trials, from their (task, setting, episode)."""
+    trials = [robustness.Trial(t, s, int(e)) for t, s, e in zip(task_names, settings_per_trial, episodes)]
+    return robustness.trial_configs(trials, base_seed)
+
+
+__all__ = ["EXECUTIONS", "InferenceSettings", "GripperState", "LoopState", "gripper_command", "gripper_init",
+           "learned_policy", "load_policy", "prompt_table", "resize_frames", "trial_disturbances"]

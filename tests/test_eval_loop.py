@@ -1,0 +1,191 @@
+"""A trained policy in the rollout loop: equality with the serving Policy, chunked execution, history resets,
+identical disturbed frames for different policies, the gripper post-processing, and eval.py end to end."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cronus_jax import robustness
+from cronus_jax.evaluation import policy_loop
+from cronus_jax.policy import Policy
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMERA = "cam"
+
+
+class FakeTask(NamedTuple):
+    cameras: tuple
+    instructions: tuple
+
+
+class FakeController(NamedTuple):
+    gripper_mode: str
+
+
+class FakeEnv(NamedTuple):
+    """What learned_policy reads of a ManipulationEnv; lets the loop run on chosen frames, no physics."""
+
+    task: FakeTask
+    controller: FakeController
+    render_images: bool = True
+    image_size: int = 224
+
+
+class PS(NamedTuple):
+    step: jax.Array
+    trial: dict
+
+
+class EnvState(NamedTuple):
+    pipeline_state: PS
+    info: dict
+    obs: dict
+
+
+def _env(instructions=("put the carrot on the plate",), mode="open_positive"):
+    return FakeEnv(FakeTask((CAMERA,), instructions), FakeController(mode))
+
+
+def _frames(steps, batch, seed=0):
+    return np.random.default_rng(seed).integers(0, 255, (steps, batch, 224, 224, 3), dtype=np.uint8)
+
+
+def _run(policy, frames, steps, tasks, trial=None):
+    """Drive policy.step over per-step frames; step counters restart where `steps` says. Returns the
+    actions and the policy's recorded outputs (delivered frames, FIFO counts, chunks) per step."""
+    b = frames.shape[1]
+    step_fn = jax.jit(policy.step)
+    ls = policy.init(b)
+    out = []
+    for i in range(frames.shape[0]):
+        state = EnvState(PS(jnp.asarray(steps[i], jnp.int32), trial or {}), {"task": jnp.asarray(tasks[i])},
+                         {CAMERA: jnp.asarray(frames[i])})
+        action, ls = step_fn(policy.params, ls, state, jax.random.fold_in(jax.random.key(0), i))
+        out.append((np.asarray(action), policy.record(ls)["delivered"], np.asarray(ls.fifo.count), np.asarray(ls.chunk)))
+    return out
+
+
+def test_loop_step_equals_the_serving_policy(bundle):
+    """Ensemble execution in the loop == Policy.step called per frame (same keys), gripper mapped to +-1."""
+    served = Policy.load(bundle)
+    loop = policy_loop.learned_policy(Policy.load(bundle), _env())
+    frames = _frames(3, 1)
+    out = _run(loop, frames, [[0], [1], [2]], [[0]] * 3)
+    for i in range(3):
+        expected = served.step(frames[i, 0], "put the carrot on the plate")
+        got = out[i][0][0]
+        np.testing.assert_allclose(got[:6], expected[:6], atol=2e-5)
+        assert got[6] == (1.0 if expected[6] > 0.5 else -1.0)
+    assert list(out[-1][2]) == [3]  # the FIFO filled one feature per step
+
+
+def test_chunk_execution_replans_every_chunk_steps_and_history_resets(bundle):
+    settings = policy_loop.InferenceSettings(execution="chunk", chunk_steps=3)
+    loop = policy_loop.learned_policy(Policy.load(bundle), _env(("a", "b")), settings)
+    frames = _frames(7, 2)
+    # row 0: one episode of 7 steps; row 1: its instruction changes at step 4 (a new history)
+    out = _run(loop, frames, [[i, i] for i in range(7)], [[0, 0]] * 4 + [[0, 1]] * 3)
+    actions = np.stack([o[0] for o in out])
+    chunks = np.stack([o[3] for o in out])
+    counts = np.stack([o[2] for o in out])
+    for t in range(7):  # row 0 executes the chunk planned at the last multiple of 3
+        np.testing.assert_allclose(actions[t, 0, :6], chunks[t, 0, t % 3, :6], atol=1e-6)
+    assert np.array_equal(chunks[1, 0], chunks[0, 0]) and np.array_equal(chunks[2, 0], chunks[0, 0])
+    assert not np.allclose(chunks[3, 0], chunks[0, 0])
+    assert list(counts[:, 0]) == [1, 1, 1, 2, 2, 2, 3]  # a feature enters the FIFO only when planning
+    assert list(counts[:, 1]) == [1, 1, 1, 2, 1, 1, 1]  # row 1 restarts at step 4 and replans at once
+    np.testing.assert_allclose(actions[4, 1, :6], chunks[4, 1, 0, :6], atol=1e-6)
+
+
+def test_two_policies_meet_identical_disturbed_frames(bundle):
+    first = Policy.load(bundle)
+    trials = [robustness.Trial("carrot_on_plate", robustness.make_setting("frame_dropping", "1:1"), 0),
+              robustness.Trial("carrot_on_plate", robustness.make_setting("gaussian_noise", "1:0"), 0)]
+    trial = {"disturbance": robustness.trial_configs(trials)}
+    frames = _frames(4, 2, seed=1)
+    steps, tasks = [[i, i] for i in range(4)], [[0, 0]] * 4
+    loop = policy_loop.learned_policy(first, _env())
+    other = dataclasses.replace(loop, params=jax.tree_util.tree_map(lambda x: x * 1.5, loop.params))  # another model
+    runs = [_run(p, frames, steps, tasks, trial) for p in (loop, other)]
+    assert not np.allclose(runs[0][-1][0], runs[1][-1][0])  # the two policies do act differently
+    delivered = [np.stack([np.asarray(o[1]) for o in r]) for r in runs]
+    np.testing.assert_array_equal(delivered[0], delivered[1])
+    # frame dropping at 1:1 delivers the previous delivered frame on odd steps; noise touches every step
+    for t in range(4):
+        expected = frames[t - 1, 0] if t % 2 else frames[t, 0]
+        np.testing.assert_array_equal(delivered[0][t, 0], expected)
+        assert np.mean(delivered[0][t, 1] != frames[t, 1]) > 0.5
+
+
+def _sticky_reference(gs):
+    """SimplerEnv's Google-robot gripper rule, written as its stateful loop."""
+    previous, on, repeat, held, out = None, False, 0, 0.0, []
+    for g in gs:
+        relative = 0.0 if previous is None else previous - g
+        previous = g
+        if abs(relative) > 0.5 and not on:
+            on, held = True, relative
+        if on:
+            repeat += 1
+            relative = held
+        if repeat == policy_loop.STICKY_REPEATS:
+            on, repeat, held = False, 0, 0.0
+        out.append(relative)
+    return out
+
+
+def test_gripper_post_processing_matches_the_release_rules():
+    g = jnp.asarray([0.9, 0.2, 0.5, 0.51])
+    state = policy_loop.gripper_init(4)
+    widowx, _ = policy_loop.gripper_command("open_positive", g, state, jnp.zeros(4, bool))
+    franka, _ = policy_loop.gripper_command("close_positive", g, state, jnp.zeros(4, bool))
+    np.testing.assert_array_equal(widowx, [1, -1, -1, 1])
+    np.testing.assert_array_equal(franka, [-1, 1, 1, -1])
+    gs = [1.0, 1.0, 0.0, 0.0, 1.0] + [0.0] * 10 + [1.0, 0.0] + [1.0] * 12  # changes inside a hold are ignored
+    state, got = policy_loop.gripper_init(1), []
+    for i, v in enumerate(gs):
+        c, state = policy_loop.gripper_command("relative", jnp.asarray([v]), state, jnp.asarray([i == 0]))
+        got.append(float(c[0]))
+    np.testing.assert_allclose(got, _sticky_reference(gs))
+    assert 1.0 in got and -1.0 in got
+
+
+def test_bad_inference_settings_are_refused():
+    from cronus_jax.model.config import ConfigError
+
+    with pytest.raises(ConfigError, match="execution="):
+        policy_loop.InferenceSettings(execution="chunky").check(16)
+    with pytest.raises(ConfigError, match=r"chunk_steps=20 must be in \[1, 16\]"):
+        policy_loop.InferenceSettings(chunk_steps=20).check(16)
+    with pytest.raises(ConfigError, match="no such file"):
+        policy_loop.load_policy("/nonexistent/bundle")
+
+
+def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_path):
+    """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line."""
+    out = tmp_path / "or"
+    cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", str(tiny_workdir), "--benchmark", "simplerenv_or",
+           "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate", "--trials_per_task", "2",
+           "--max_steps", "4", "--batch_size", "4", "--out", str(out), "--videos", "1", "--video_format", "gif",
+           "--progress=false"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["carrot_on_plate"]["trials"] == 2 and "simplerenv_or" in summary
+    trials = json.loads((out / "trials.json").read_text())
+    assert sorted({t["setting"] for t in trials}) == ["clean", "full_occlusion@1:1"] and len(trials) == 4
+    for name in ("report.md", "summary.json", "sr_by_setting.png", "r_score_by_setting.png"):
+        assert (out / name).stat().st_size > 0
+    assert len(list((out / "videos").glob("*.gif"))) == 1
+    bad = subprocess.run(cmd[:2] + ["--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: --checkpoint=")
