@@ -21,16 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int) -> dict:
+def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict | None = None) -> dict:
+    """First-call (compile) time and median time of `steps` control steps of `batch` trials."""
     from cronus_jax.sim import rollout
-    from cronus_jax.sim.env import ManipulationEnv
-    from cronus_jax.sim.tasks import make_task
 
-    env = ManipulationEnv(make_task("widowx_bridge"), render_images=render_images, image_size=image_size)
-    policy = rollout.expert_policy(env)
     run = rollout.make_rollout(env, policy, steps)
     ids = np.arange(batch) % env.num_trials
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
+    trials.update(extra or {})
     start = time.perf_counter()
     jax.block_until_ready(run(trials, jnp.int32(0)))
     compile_s = time.perf_counter() - start
@@ -40,11 +38,19 @@ def measure(batch: int, render_images: bool, steps: int, repeats: int, image_siz
         jax.block_until_ready(run(trials, jnp.int32(r + 1)))
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
-    substeps = env.task.robot.substeps
-    return {"batch": batch, "render": render_images, "image_size": image_size if render_images else None,
-            "steps": steps, "first_call_s": round(compile_s, 2), "median_s": round(median, 4),
+    return {"batch": batch, "steps": steps, "first_call_s": round(compile_s, 2), "median_s": round(median, 4),
             "env_steps_per_s": round(batch * steps / median, 1),
-            "physics_steps_per_s": round(batch * steps * substeps / median, 1)}
+            "physics_steps_per_s": round(batch * steps * env.task.robot.substeps / median, 1)}
+
+
+def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int) -> dict:
+    from cronus_jax.sim import rollout
+    from cronus_jax.sim.env import ManipulationEnv
+    from cronus_jax.sim.tasks import make_task
+
+    env = ManipulationEnv(make_task("widowx_bridge"), render_images=render_images, image_size=image_size)
+    row = time_rollout(env, rollout.expert_policy(env), batch, steps, repeats)
+    return {"render": render_images, "image_size": image_size if render_images else None, **row}
 
 
 def main() -> None:

@@ -14,6 +14,7 @@ import pytest
 
 from cronus_jax.data import DatasetError, generate, pipeline, rlds, writer
 from cronus_jax.data.synthetic import canonical_episodes
+from cronus_jax.model.config import ConfigError
 from cronus_jax.text import ByteTokenizer, encode_prompt, pad_batch
 from test_data_standardize import HAND_ACTIONS, HAND_CHUNKS, HAND_OBSERVATIONS
 
@@ -236,7 +237,7 @@ def test_a_missing_dataset_stops_training_before_anything_is_compiled(tmp_path):
 
 
 def _fake_rollout(calls):
-    def expert_episodes(suite, episodes, seed, image_size):
+    def expert_episodes(suite, episodes, seed, image_size, batch_size=16, tasks=None):
         calls.append((suite, episodes, seed, image_size))
         layout = {"widowx_bridge": "bridge"}.get(suite, "fractal" if suite.startswith("google_") else "libero")
         for episode in canonical_episodes(layout, episodes, 4, image_size, seed):
@@ -279,3 +280,25 @@ def test_tensorflow_stays_out_of_the_runtime():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_the_sim_source_generates_real_expert_demos_once_then_reuses_them(tmp_path, monkeypatch):
+    """data.source='sim' (the tiny default): MJX experts -> RLDS in the cache -> training; a second run reuses
+    the finished set (no simulation), and a half-written one is never taken for it."""
+    from cronus_jax.data import demos
+    from cronus_jax.train.loop import train
+
+    config = _tiny_train_config(tmp_path / "cache", tmp_path / "stats", "", steps=2)
+    config.data.update(source="sim", episodes=2, sim_tasks="carrot_on_plate", sim_image_size=32, sim_max_steps=30)
+    key = demos.cache_key("widowx_bridge", ("carrot_on_plate",), 2, 32, 0, 30)
+    (tmp_path / "cache" / f"{key}.partial-1").mkdir(parents=True)  # debris of an interrupted run: ignored
+    metrics = train(config, tmp_path / "run", progress=False)
+    assert metrics["step"] == 2 and np.isfinite(metrics["loss"])
+    found = demos.dataset_dir(tmp_path / "cache" / key, "widowx_bridge")
+    statistics = json.loads((found / "dataset_statistics.json").read_text())
+    assert statistics["num_trajectories"] == 2 and statistics["num_transitions"] > 4
+    with pytest.raises(ConfigError, match="data.sim_tasks='fly_away'"):
+        demos.ensure_demos(str(tmp_path / "cache"), "widowx_bridge", ("fly_away",), 2, 32)
+    monkeypatch.setattr("cronus_jax.data.generate.generate", lambda *a, **k: pytest.fail("regenerated a cached set"))
+    assert demos.ensure_demos(str(tmp_path / "cache"), "widowx_bridge", ("carrot_on_plate",), 2, 32, 0, 30)[0] == \
+        str(tmp_path / "cache" / key)

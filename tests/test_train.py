@@ -27,6 +27,7 @@ def _config(module="post_train", steps=4, **train_overrides):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     config = mod.get_config("tiny")
+    config.data.source = "synthetic"  # the training machinery, not the data, is under test here
     config.data.update(SMALL)
     config.train.steps = steps
     config.train.log_every = 1
@@ -136,7 +137,7 @@ mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
 out = {}
 for name, (data, fsdp, devices) in {"single": (1, 1, jax.devices()[:1]), "sharded": (2, 4, jax.devices())}.items():
     config = mod.get_config("tiny")
-    config.data.update(batch_size=8, episodes=4, episode_length=6)
+    config.data.update(source="synthetic", batch_size=8, episodes=4, episode_length=6)
     config.train.mesh.data, config.train.mesh.fsdp = data, fsdp
     s = setup(config, devices)
     state = initial_state(s, config)
@@ -167,7 +168,8 @@ def test_sigterm_saves_a_restorable_checkpoint(tmp_path):
     workdir = tmp_path / "run"
     args = [sys.executable, "train.py", "--config", "configs/post_train.py:tiny", "--workdir", str(workdir),
             "--noprogress", "--config.train.steps=1000", "--config.train.checkpoint_every=1000",
-            "--config.data.batch_size=2", "--config.data.episodes=4", "--config.data.episode_length=6"]
+            "--config.data.source=synthetic", "--config.data.batch_size=2", "--config.data.episodes=4",
+            "--config.data.episode_length=6"]
     proc = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     tb = workdir / "tensorboard"
     deadline = time.time() + 600

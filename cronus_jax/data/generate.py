@@ -56,7 +56,8 @@ def layout_cameras(episodes: Iterator[dict], primary: str, cameras: tuple[str, .
 
 
 def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: int = 256,
-             force: bool = False) -> dict:
+             force: bool = False, tasks: tuple[str, ...] | None = None, batch_size: int = 16,
+             max_steps: int | None = None) -> dict:
     """Roll out the suite's experts and write them; returns a summary (path, episodes, transitions)."""
     from cronus_jax.data import oxe
 
@@ -71,7 +72,11 @@ def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: 
     name = oxe.generated_dataset_name(suite)
     writer.check_output_free(out, layout, name, force)
     spec = writer.layout(layout)
-    stream = layout_cameras(rollouts(suite, episodes, seed, image_size), spec.required_cameras[0], spec.cameras)
+    options = {"tasks": tuple(tasks)} if tasks else {}
+    if max_steps:
+        options["max_steps"] = int(max_steps)
+    stream = layout_cameras(rollouts(suite, episodes, seed, image_size, batch_size=batch_size, **options),
+                            spec.required_cameras[0], spec.cameras)
     path = writer.write_dataset(stream, layout, out, name=name, force=force)
     statistics = json.loads((path / rlds.STATISTICS_FILE).read_text())
     return {"dataset": str(path), "name": name, "layout": layout, "episodes": statistics["num_trajectories"],
@@ -87,12 +92,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--image-size", type=int, default=256, help="rendered frame size (the OXE copies: 256)")
     parser.add_argument("--force", action="store_true", help="replace an existing dataset of the same name")
+    parser.add_argument("--tasks", default="", help="comma-separated tasks of the suite (default: all)")
+    parser.add_argument("--batch-size", type=int, default=16, help="trials simulated together")
+    parser.add_argument("--max-steps", type=int, default=0, help="simulate at most this many steps (0: the episode)")
     args = parser.parse_args(argv)
     from cronus_jax.data import DatasetError
 
     try:
         summary = generate(args.suite, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                           force=args.force)
+                           force=args.force, tasks=tuple(t for t in args.tasks.split(",") if t),
+                           batch_size=args.batch_size, max_steps=args.max_steps or None)
     except (SimulatorUnavailable, DatasetError, FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

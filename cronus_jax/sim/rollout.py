@@ -137,28 +137,45 @@ def summarize(env: ManipulationEnv, result: dict) -> dict[str, dict]:
     return out
 
 
+def interleaved_trials(task_of_trial: np.ndarray, task_ids: list[int]) -> np.ndarray:
+    """The trials of the given tasks, alternating between tasks (so any prefix mixes them)."""
+    per_task = [np.flatnonzero(task_of_trial == t) for t in task_ids]
+    longest = max(len(p) for p in per_task)
+    return np.asarray([p[i] for i in range(longest) for p in per_task if i < len(p)])
+
+
 def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 224, batch_size: int = 16,
-                    successful_only: bool = True, tail_steps: int = 3) -> Iterator[dict]:
+                    successful_only: bool = True, tail_steps: int = 3, tasks: tuple[str, ...] | None = None,
+                    max_steps: int | None = None) -> Iterator[dict]:
     """Scripted-expert demonstrations for the data writer, as canonical episode dicts::
 
         {"images": {camera: (T, H, W, 3) uint8}, "state": (T, 7) xyz, rpy (from home), gripper opening (1 open),
          "action": (T, 7) the commanded delta actions (robot's native gripper sign),
          "instruction": str, "task": str, "trial_id": int, "success": bool}
 
-    Trials cycle through the suite; each episode stops `tail_steps` control steps after its first
-    success (as a teleoperator stops), and failed ones are skipped unless `successful_only` is False.
+    Trials cycle through the suite's tasks (or `tasks`), alternating between them; each episode stops
+    `tail_steps` control steps after its first success (as a teleoperator stops), and failed ones are
+    skipped unless `successful_only` is False. `max_steps` simulates fewer steps than the episode length
+    (the experts finish in about 20), which makes generation proportionally cheaper.
     """
     from cronus_jax.sim.tasks import make_task
 
     env = ManipulationEnv(make_task(suite), render_images=True, image_size=image_size)
+    names = env.task.task_names
+    unknown = sorted(set(tasks or ()) - set(names))
+    if unknown:
+        raise ValueError(f"tasks {', '.join(unknown)} are not in suite {suite!r}; expected some of {', '.join(names)}.")
+    order = interleaved_trials(np.asarray(env.task.trials["task"]),
+                               [i for i, n in enumerate(names) if not tasks or n in tasks])
     policy = expert_policy(env)
     cams = env.task.cameras
     record = ("actions", "proprio", "placed", *cams)
-    steps = int(np.max(env.task.trials["episode_steps"]))
+    steps = int(np.max(np.asarray(env.task.trials["episode_steps"])[order]))
+    steps = min(steps, max_steps) if max_steps else steps
     rollout = make_rollout(env, policy, steps, record)
     made, rnd = 0, 0
     while made < episodes:
-        ids = (np.arange(batch_size) + rnd * batch_size) % env.num_trials
+        ids = order[(np.arange(batch_size) + rnd * batch_size) % len(order)]
         trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
         out = jax.device_get(rollout(trials, jnp.int32(seed + rnd)))
         rnd += 1
@@ -169,7 +186,7 @@ def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 
             ok = bool(placed.any())
             if successful_only and not ok:
                 continue
-            length = int(env.task.trials["episode_steps"][tid])
+            length = min(int(env.task.trials["episode_steps"][tid]), steps)
             if ok:
                 length = min(length, int(np.argmax(placed)) + tail_steps)
             proprio = np.asarray(out["proprio"][i, :length])

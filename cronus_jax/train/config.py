@@ -20,14 +20,20 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.model = model_preset(variant)
 
     c.data = ml_collections.ConfigDict()
-    c.data.source = "synthetic"
+    # "sim": MJX expert demonstrations generated once and cached (the embedded default of `tiny`);
+    # "synthetic": procedural arrays, no simulator; "rlds": datasets on local disk
+    c.data.source = "sim" if variant == "tiny" else "synthetic"
     c.data.batch_size = batch
-    c.data.episodes = 32
-    c.data.episode_length = 16
+    c.data.episodes = 12 if variant == "tiny" else 32  # synthetic and sim: how many episodes
+    c.data.episode_length = 16  # synthetic only
+    c.data.sim_suite = "widowx_bridge"
+    c.data.sim_tasks = "spoon_on_towel,carrot_on_plate,stack_cube"  # the 60-step tasks: quick to generate
+    c.data.sim_image_size = 224
+    c.data.sim_max_steps = 40  # the experts finish in ~20 steps; simulating the full 60 costs 50% more
     c.data.prompt_length = 96  # byte-level prompts of the synthetic source are ~80 tokens
     c.data.seed = 0
     # data.source="rlds": a mixture of RLDS datasets on local disk (cronus_jax/data/pipeline.py)
-    c.data.dir = ""  # holds <name>/<version>/ for every dataset of the mixture
+    c.data.dir = ""  # holds <name>/<version>/ for every dataset of the mixture (sim: the cache, "" = default)
     c.data.datasets = ""  # the mixture, "name:weight,...", e.g. "bridge_dataset:1.0,fractal20220817_data:1.0"
     c.data.weighting = "transitions"  # weight x each dataset's transitions (the release), or "explicit"
     c.data.split = "train"

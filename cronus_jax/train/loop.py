@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import jax
+import ml_collections
 import jax.numpy as jnp
 import numpy as np
 
@@ -69,17 +70,26 @@ def plan(config: Any) -> Plan:
     return Plan(config.stage, model_config, steps, batch, batch // processes, PRECISIONS[config.train.precision])
 
 
-DATA_SOURCES = ("synthetic", "rlds")
+DATA_SOURCES = ("sim", "synthetic", "rlds")
 
 
 def make_source(config: Any, p: Plan) -> BatchSource:
     if config.data.source not in DATA_SOURCES:
         raise ConfigError(f"data.source={config.data.source!r}; expected one of {DATA_SOURCES}.")
-    if config.data.source == "rlds":
+    if config.data.source in ("rlds", "sim"):
         from cronus_jax.data.pipeline import source_from_config  # imports TensorFlow, so only when asked for
 
+        data = config.data
+        if data.source == "sim":  # generated (once) MJX expert demonstrations, read as any RLDS dataset
+            from cronus_jax.data.demos import ensure_demos
+
+            tasks = tuple(t for t in str(data.sim_tasks).split(",") if t)
+            root, name = ensure_demos(str(data.dir), str(data.sim_suite), tasks, int(data.episodes),
+                                      int(data.sim_image_size), int(data.seed), int(data.sim_max_steps))
+            data = ml_collections.ConfigDict(data.to_dict())
+            data.dir, data.datasets = root, f"{name}:1.0"
         # each process reads its own part of every dataset and yields its p.local_batch rows of the batch
-        return source_from_config(config.data, p.stage, p.model_config, jax.process_index(), jax.process_count())
+        return source_from_config(data, p.stage, p.model_config, jax.process_index(), jax.process_count())
     from cronus_jax.data.synthetic import SyntheticDemos, SyntheticSpec
 
     c = p.model_config

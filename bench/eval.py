@@ -1,0 +1,91 @@
+"""Policy-in-the-loop throughput: batched Bridge rollouts where every control step renders the camera,
+applies a SimplerEnv-OR disturbance, runs the policy step (backbone + FIFO, DDIM 10 + guidance,
+ensemble), post-processes the gripper and steps the physics; against the same rollout with the scripted
+expert (rendering and disturbing, but no network) as the baseline.
+
+    python bench/eval.py                                       # CPU: tiny model, batches 1,4,8
+    python bench/eval.py --variant qwen05b --batches 64,256 --json out.json     # GPU, random bf16 weights
+
+Reports env steps/s and trials/min, a trial being the suite's 60 control steps (eggplant's 120 count
+double), as eval.py's SimplerEnv-OR sweep would spend them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from inference import random_params  # noqa: E402
+from sim import time_rollout  # noqa: E402
+
+TRIAL_STEPS = 60
+
+
+def learned(env, variant: str):
+    from cronus_jax import text
+    from cronus_jax.evaluation import policy_loop
+    from cronus_jax.model import cronus
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+    from cronus_jax.policy import Policy
+
+    config = CronusConfig.from_dict(model_preset(variant))
+    dtype = jnp.float32 if variant == "tiny" else jnp.bfloat16
+    params = random_params(cronus.CronusVLA(config, dtype), dtype)
+    policy = Policy(config, params, text.ByteTokenizer(), "bytes", None, dtype=dtype)
+    return policy_loop.learned_policy(policy, env)
+
+
+def main() -> None:
+    from cronus_jax import robustness
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+    from cronus_jax.sim import rollout
+    from cronus_jax.sim.env import ManipulationEnv
+    from cronus_jax.sim.tasks import make_task
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variant", default="tiny")
+    p.add_argument("--batches", default="1,4,8")
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--disturbance", default="gaussian_noise:1:1", help="'<type>:<ratio>' for every trial, or 'clean'")
+    p.add_argument("--policies", default="expert,learned")
+    p.add_argument("--json", default=None)
+    a = p.parse_args()
+    image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
+    env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
+    setting = robustness.parse_settings(a.disturbance)[0]
+    policies = {"expert": lambda: rollout.expert_policy(env), "learned": lambda: learned(env, a.variant)}
+    rows = []
+    for name in a.policies.split(","):
+        policy = policies[name]()
+        for b in (int(x) for x in a.batches.split(",")):
+            trials = [robustness.Trial("carrot_on_plate", setting, e) for e in range(b)]
+            extra = {"disturbance": robustness.trial_configs(trials)}
+            row = {"policy": name, "variant": a.variant if name == "learned" else None, "disturbance": setting.name,
+                   "image_size": image_size, **time_rollout(env, policy, b, a.steps, a.repeats, extra)}
+            row["trials_per_min"] = round(60 * row["env_steps_per_s"] / TRIAL_STEPS, 2)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    meta = {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(), "jax": jax.__version__,
+            "python": platform.python_version()}
+    print(f"\n{'policy':8} {'batch':>6} {'env steps/s':>12} {'trials/min':>11} {'first call s':>13}")
+    for r in rows:
+        print(f"{r['policy']:8} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['trials_per_min']:11.2f} "
+              f"{r['first_call_s']:13.1f}")
+    print(json.dumps({"meta": meta, "rows": rows}))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
