@@ -17,7 +17,11 @@ from cronus_jax.cli import run
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file and variant, e.g. configs/post_train.py:tiny.")
 _WORKDIR = flags.DEFINE_string("workdir", None, "Where checkpoints, TensorBoard logs and assets go.")
-_DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first (multi-host).")
+_DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first (multi-host); "
+                                  "without the three flags below it detects the cluster (TPU, Slurm, Open MPI).")
+_COORDINATOR = flags.DEFINE_string("coordinator_address", None, "host:port of process 0, with --distributed")
+_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "how many processes, with --distributed")
+_PROCESS_ID = flags.DEFINE_integer("process_id", None, "this process's index, with --distributed")
 _PROGRESS = flags.DEFINE_bool("progress", True, "Show a progress bar with ETA.")
 
 
@@ -31,7 +35,8 @@ def main(argv):
 
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     if _DISTRIBUTED.value:
-        jax.distributed.initialize()
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only processes talk over gloo
+        jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
     from cronus_jax.train.loop import TrainingDiverged, train
 
     try:

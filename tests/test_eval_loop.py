@@ -173,11 +173,13 @@ def test_bad_inference_settings_are_refused():
 def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_path):
     """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line."""
     out = tmp_path / "or"
-    cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", str(tiny_workdir), "--benchmark", "simplerenv_or",
+    relative = os.path.relpath(tiny_workdir, ROOT)  # as a user types it (orbax itself needs absolute paths)
+    cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, "--benchmark", "simplerenv_or",
            "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate", "--trials_per_task", "2",
            "--max_steps", "4", "--batch_size", "4", "--out", str(out), "--videos", "1", "--video_format", "gif",
            "--progress=false"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=ROOT,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["carrot_on_plate"]["trials"] == 2 and "simplerenv_or" in summary

@@ -210,3 +210,37 @@ def test_train_cli_reports_a_bad_value_in_one_line(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().splitlines()[-1] == (
         "error: optim.schedule='exponential'; expected one of ('constant', 'linear', 'cosine').")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_train_as_one_process_with_two_devices(tmp_path):
+    """train.py --distributed: 2 CPU processes (gloo), each feeding its own half of the global batch,
+    give the params of one process over 2 devices with the same global batch."""
+    common = ["train.py", "--config", "configs/post_train.py:tiny", "--noprogress", "--config.data.source=synthetic",
+              "--config.data.batch_size=4", "--config.data.episodes=4", "--config.data.episode_length=6",
+              "--config.train.steps=2", "--config.train.checkpoint_every=2"]
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, *common, "--workdir", str(tmp_path / "two"), "--distributed",
+                               "--coordinator_address", f"localhost:{port}", "--num_processes", "2",
+                               "--process_id", str(i)], cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    env = {**_env(), "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    single = subprocess.run([sys.executable, *common, "--workdir", str(tmp_path / "one")], cwd=ROOT, env=env,
+                            capture_output=True, text=True, timeout=900)
+    outs = [p.communicate(timeout=900) for p in procs]
+    assert single.returncode == 0, single.stderr[-3000:]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    losses = [json.loads(out.strip().splitlines()[-1])["loss"] for out, _ in outs]
+    one = json.loads(single.stdout.strip().splitlines()[-1])["loss"]
+    np.testing.assert_allclose(losses, [one, one], rtol=1e-5)
+    (two_params, _), (one_params, _) = checkpoint.restore_params(tmp_path / "two"), checkpoint.restore_params(tmp_path / "one")
+    for a, b in zip(jax.tree_util.tree_leaves(two_params), jax.tree_util.tree_leaves(one_params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import jax
 import orbax.checkpoint as ocp
 
 ITEMS = ("state", "params", "assets")
@@ -41,12 +42,16 @@ def restore_state(mgr: ocp.CheckpointManager, abstract_state: Any, step: int | N
 
 def restore_params(checkpoint_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     """(params as stored, assets) of the latest step of a training workdir, for a later stage or export."""
-    root = Path(checkpoint_dir)
+    root = Path(checkpoint_dir).absolute()  # orbax refuses relative paths
     mgr = ocp.CheckpointManager(root / "checkpoints" if (root / "checkpoints").is_dir() else root,
                                 item_names=ITEMS, options=ocp.CheckpointManagerOptions(read_only=True))
     step = mgr.latest_step()
     if step is None:
         raise FileNotFoundError(f"{checkpoint_dir} holds no checkpoint; expected a training workdir.")
-    restored = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(),
+    # onto this process's first device, whatever mesh wrote it (8 GPUs -> 1, 2 processes -> 1)
+    stored = ocp.StandardCheckpointHandler().metadata(Path(mgr.directory) / str(step) / "params").tree
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree_util.tree_map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), stored)
+    restored = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(target),
                                                          assets=ocp.args.JsonRestore()))
     return restored["params"], restored["assets"]

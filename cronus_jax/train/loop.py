@@ -97,11 +97,17 @@ def make_source(config: Any, p: Plan) -> BatchSource:
         episodes=int(config.data.episodes), episode_length=int(config.data.episode_length),
         image_size=c.image_size, num_frames=c.num_frames, chunk_length=c.decoder.chunk_length,
         action_dim=c.decoder.action_dim, prompt_length=int(config.data.prompt_length),
-        seed=int(config.data.seed) + jax.process_index()))
+        seed=int(config.data.seed)))
     if p.stage == "pretrain":
         tokenizer = cronus.action_tokenizer(c)
-        return _Source(lambda step, size: demos.pretrain_batch(step, size, tokenizer))
-    return _Source(demos.post_train_batch)
+        make = lambda step, size: demos.pretrain_batch(step, size, tokenizer)  # noqa: E731
+    else:
+        make = demos.post_train_batch
+    # every process draws the same global batch and keeps its own rows: cheap for procedural data, and a
+    # run's batches then do not depend on how many processes share it
+    index, count = jax.process_index(), jax.process_count()
+    return _Source(lambda step, size: jax.tree_util.tree_map(
+        lambda x: x[index * size:(index + 1) * size], make(step, size * count)))
 
 
 @dataclasses.dataclass(frozen=True)
