@@ -38,8 +38,8 @@ flags.DEFINE_string("settings", "all", "benchmark settings: 'all', 'clean', '<ty
 flags.DEFINE_list("tasks", [], "only these tasks of the suite (default: all)")
 flags.DEFINE_integer("max_steps", 0, "cut every episode to this many control steps (0: the suite's lengths; smoke runs)")
 flags.DEFINE_integer("trials_per_task", 0, "run the first N trials of each task (0: all; per setting for a benchmark)")
-flags.DEFINE_integer("batch_size", 24, "trials per compiled batch (0: all at once); on CPU, batches of 64 and\n"
-                     "more of the Bridge rollout stalled inside XLA (jax 0.10.2), so the default is 24")
+flags.DEFINE_integer("batch_size", 0, "trials per compiled batch; 0: 1 on CPU (batching slows the MJX step down\n"
+                     "there, see BENCHMARKS.md) and 256 on an accelerator")
 flags.DEFINE_integer("seed", 0, "seed of every random draw (per trial: folded with the trial id)")
 flags.DEFINE_string("out", None, "directory for trials.json, summary.json, report.md, plots and videos")
 flags.DEFINE_bool("progress", True, "show a progress bar")
@@ -83,6 +83,12 @@ def plan_runs(env: Any, settings: list, per_task: int, tasks: list[str] | None =
             first = int(np.flatnonzero(task_ids == t)[0])
             runs += [{"env_trial": int(i), "task": name, "setting": setting, "episode": int(i) - first} for i in of_task]
     return runs
+
+
+def default_batch_size() -> int:
+    import jax
+
+    return 1 if jax.default_backend() == "cpu" else 256
 
 
 def print_table(summary: dict) -> None:
@@ -144,8 +150,9 @@ def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, ou
     else:
         key = "delivered"
     sub = None if extra is None else {k: _take(v, chosen) for k, v in extra.items()}
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]),
-                               record=(key,), extra=sub, max_steps=FLAGS.max_steps or None)
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or default_batch_size(),
+                               trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]), record=(key,), extra=sub,
+                               max_steps=FLAGS.max_steps or None)
     paths = []
     for row, i in enumerate(chosen):
         r = runs[i]
@@ -157,14 +164,16 @@ def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, ou
 
 
 def pick_video_runs(runs: list[dict], count: int) -> list[int]:
-    """The first run of each setting in turn (so a benchmark's videos show different disturbances)."""
-    firsts, seen = [], set()
-    for i, r in enumerate(runs):
-        if r["setting"] not in seen:
-            seen.add(r["setting"])
-            firsts.append(i)
-    rest = [i for i in range(len(runs)) if i not in firsts]
-    return (firsts + rest)[:count]
+    """Runs to film, most varied first: the first run of each disturbance type (clean included), then of
+    each remaining setting, then the rest in order."""
+    def firsts(key) -> list[int]:
+        seen: dict = {}
+        for i, r in enumerate(runs):
+            seen.setdefault(key(r), i)
+        return list(seen.values())
+
+    order = firsts(lambda r: r["setting"].disturbance) + firsts(lambda r: r["setting"]) + list(range(len(runs)))
+    return list(dict.fromkeys(order))[:count]
 
 
 def _take(tree: Any, rows: list[int]) -> Any:
@@ -202,7 +211,7 @@ def main(argv: list[str]) -> None:
         bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
                    file=sys.stderr)
     start = time.time()
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or None,
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or default_batch_size(),
                                trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
                                progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None)
     if bar:

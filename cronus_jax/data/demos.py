@@ -33,6 +33,14 @@ def dataset_dir(root: Path, suite: str) -> Path | None:
     return versions[-1] if versions else None
 
 
+def _batch_size(episodes: int) -> int:
+    """One trial at a time on CPU, where batching slows MJX down (BENCHMARKS.md); elsewhere one batch with
+    room for the few trials an expert fails (spoon: 2 of 24)."""
+    import jax
+
+    return 1 if jax.default_backend() == "cpu" else min(episodes + max(2, episodes // 4), 64)
+
+
 def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, image_size: int, seed: int = 0,
                  max_steps: int = 0) -> tuple[str, str]:
     """-> (data dir, dataset name) of the cached set, generating it first if it is not there yet."""
@@ -52,9 +60,8 @@ def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, i
         shutil.rmtree(partial, ignore_errors=True)
         try:
             try:
-                # one simulated batch with room for the few trials an expert fails (spoon: 2 of 24)
                 generate(suite, episodes, str(partial), seed=seed, image_size=image_size, tasks=tasks or None,
-                         batch_size=min(episodes + max(2, episodes // 4), 64), max_steps=max_steps or None)
+                         batch_size=_batch_size(episodes), max_steps=max_steps or None)
             except ValueError as e:  # an unknown suite or task
                 raise ConfigError(f"data.sim_suite={suite!r} / data.sim_tasks={','.join(tasks)!r}: {e}") from None
             try:

@@ -70,25 +70,37 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 
     ``result`` holds per-trial ``success`` and ``grasp`` (bool (B,)) and, per step, the arrays named in
     ``record``: any of ``actions``, ``proprio``, ``placed``, ``grasped``, the camera names, and the names
-    the policy's own ``record`` gives (a learned policy's ``delivered`` frames).
+    the policy's own ``record`` gives (a learned policy's ``delivered`` frames), as (B, steps, ...).
+
+    The loop is a ``lax.while_loop`` that stops once every trial of the batch has reached its own episode
+    length (at most ``steps``), so one compiled program serves 60- and 120-step trials without simulating
+    the short ones to 120; recorded steps past a batch's end stay zero.
     """
 
     def run(trials: dict, seed: jax.Array, params: Any) -> dict:
         keys = trial_keys(seed, trials["trial_id"])
         state = jax.vmap(env.reset)(keys, trials)
         b = trials["trial_id"].shape[0]
+        limit = jnp.minimum(jnp.max(trials["episode_steps"]), steps)
 
-        def body(carry, t):
-            state, ps = carry
+        def step(state, ps, t):
             key = jax.random.fold_in(jax.random.PRNGKey(seed), t)
             actions, ps = policy.step(params, ps, state, key)
             out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
                    **(policy.record(ps) if policy.record else {})}
-            state = jax.vmap(env.step)(state, actions)
-            return (state, ps), {k: out[k] for k in record}
+            return jax.vmap(env.step)(state, actions), ps, {k: out[k] for k in record}
 
-        (state, _), per_step = jax.lax.scan(body, (state, policy.init(b)), jnp.arange(steps))
-        per_step = {k: jnp.swapaxes(v, 0, 1) for k, v in per_step.items()}  # (B, T, ...)
+        ps = policy.init(b)
+        shapes = jax.eval_shape(lambda: step(state, ps, jnp.int32(0))[2])
+        buffers = {k: jnp.zeros((steps,) + v.shape, v.dtype) for k, v in shapes.items()}
+
+        def body(carry):
+            t, state, ps, buffers = carry
+            state, ps, out = step(state, ps, t)
+            return t + 1, state, ps, {k: buffers[k].at[t].set(out[k]) for k in buffers}
+
+        _, state, _, buffers = jax.lax.while_loop(lambda c: c[0] < limit, body, (jnp.int32(0), state, ps, buffers))
+        per_step = {k: jnp.swapaxes(v, 0, 1) for k, v in buffers.items()}  # (B, T, ...)
         return {"success": state.info["success"], "grasp": state.info["grasp"], **per_step}
 
     compiled = jax.jit(run)
