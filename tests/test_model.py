@@ -247,3 +247,26 @@ def test_single_frame_step_rejects_a_frame_stack(model, params, prompt, images):
     ids, mask = prompt
     with pytest.raises(ValueError, match=r"expected \('B', 224, 224, 3\)"):
         cronus.policy_step(model, params, cronus.fifo_init(B, model.config), images, ids, mask, jax.random.key(0))
+
+
+def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, params):
+    """The release's split on the chunk axis: steps [0, action_dim) get u + s (c - u), the rest c alone."""
+    c = model.config
+    chunk = jax.random.normal(jax.random.key(11), (B, c.num_frames, c.llm.width))
+    rng = jax.random.key(12)
+    span = cronus.release_guided_steps(c)
+    assert span == c.decoder.action_dim == 7
+    partial = cronus.sample_actions(model, params, chunk, rng, guidance_scale=1.5, guided_steps=span)
+
+    schedule = diffusion.make_schedule(c.diffusion.beta_schedule, c.diffusion.train_steps, c.diffusion.sample_steps)
+    predict = lambda x, t, u: model.apply(params, x, t, chunk, jnp.full((B,), u), method=cronus.CronusVLA.predict_noise)  # noqa: E731
+
+    def release_eps(x, t):  # written from the release's rule, one model call per branch
+        cond, uncond = predict(x, t, False), predict(x, t, True)
+        return jnp.concatenate([uncond[:, :span] + 1.5 * (cond[:, :span] - uncond[:, :span]), cond[:, span:]], 1)
+
+    noise = jax.random.normal(jax.random.split(rng)[0], partial.shape)
+    np.testing.assert_allclose(np.asarray(partial), np.asarray(diffusion.ddim_sample(release_eps, schedule, noise)),
+                               atol=1e-5)
+    full = cronus.sample_actions(model, params, chunk, rng, guidance_scale=1.5)
+    assert float(jnp.max(jnp.abs(full[:, span:] - partial[:, span:]))) > 1e-5  # the two rules do differ

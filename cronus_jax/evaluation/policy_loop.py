@@ -16,13 +16,12 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from cronus_jax import actions as act
 from cronus_jax import robustness
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import Policy
+from cronus_jax.policy import Policy, control_step
 from cronus_jax.sim.rollout import BatchPolicy
 
 EXECUTIONS = ("ensemble", "chunk")
@@ -172,9 +171,9 @@ def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = Infer
             frames = robustness.DisturbanceState(images, jnp.ones_like(ls.frames.has_frame))
         images = resize_frames(images, size)
         ids, mask = ids_table[task], mask_table[task]
-        if settings.execution == "ensemble":
-            action, _, fifo, ensemble = _ensemble_action(model, params, ls, images, ids, mask, key, settings.alpha,
-                                                         sample_kwargs)
+        if settings.execution == "ensemble":  # exactly the serving Policy's step
+            action, _, fifo, ensemble = control_step(model, params, ls.fifo, ls.ensemble, images, ids, mask, key,
+                                                     alpha=settings.alpha, **sample_kwargs)
             chunk, age = ls.chunk, ls.chunk_age
         else:
             action, chunk, age, fifo = _chunk_action(model, params, ls, images, ids, mask, key, settings.chunk_steps,
@@ -188,12 +187,6 @@ def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = Infer
 
     return BatchPolicy(init=init, step=step, record=lambda ls: {"delivered": ls.frames.last_frame},
                        params=policy.params)
-
-
-def _ensemble_action(model, params, ls: LoopState, images, ids, mask, key, alpha, sample_kwargs):
-    chunk, fifo = cronus.policy_step(model, params, ls.fifo, images, ids, mask, key, **sample_kwargs)
-    action, ensemble = act.ensemble_step(ls.ensemble, chunk, alpha)
-    return action, chunk, fifo, ensemble
 
 
 def _chunk_action(model, params, ls: LoopState, images, ids, mask, key, chunk_steps: int, sample_kwargs):
@@ -228,12 +221,5 @@ def load_policy(path: str, **kwargs) -> Policy:
                       "checkpoints/ (a training workdir).")
 
 
-def trial_disturbances(settings_per_trial: list, task_names: list[str], episodes: np.ndarray,
-                       base_seed: int = 0) -> robustness.DisturbanceConfig:
-    """The (N,) disturbance configuration of N benchmark trials, from their (task, setting, episode)."""
-    trials = [robustness.Trial(t, s, int(e)) for t, s, e in zip(task_names, settings_per_trial, episodes)]
-    return robustness.trial_configs(trials, base_seed)
-
-
 __all__ = ["EXECUTIONS", "InferenceSettings", "GripperState", "LoopState", "gripper_command", "gripper_init",
-           "learned_policy", "load_policy", "prompt_table", "resize_frames", "trial_disturbances"]
+           "learned_policy", "load_policy", "prompt_table", "resize_frames"]
