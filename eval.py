@@ -85,12 +85,6 @@ def plan_runs(env: Any, settings: list, per_task: int, tasks: list[str] | None =
     return runs
 
 
-def default_batch_size() -> int:
-    import jax
-
-    return 1 if jax.default_backend() == "cpu" else 256
-
-
 def print_table(summary: dict) -> None:
     print(f"{'task':<24}{'trials':>8}{'grasp':>9}{'success':>9}")
     for name, row in summary.items():
@@ -131,7 +125,6 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
         sample_steps=FLAGS.sample_steps, guidance_scale=FLAGS.guidance_scale, release_guidance=FLAGS.release_guidance,
         execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps)
     loaded = policy_loop.load_policy(FLAGS.checkpoint)
-    settings.check(loaded.config.decoder.chunk_length)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
     return env, policy_loop.learned_policy(loaded, env, settings, FLAGS.camera), FLAGS.checkpoint
 
@@ -150,7 +143,8 @@ def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, ou
     else:
         key = "delivered"
     sub = None if extra is None else {k: _take(v, chosen) for k, v in extra.items()}
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or default_batch_size(),
+    batch_size = FLAGS.batch_size or rollout.default_batch_size(256)
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size,
                                trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]), record=(key,), extra=sub,
                                max_steps=FLAGS.max_steps or None)
     paths = []
@@ -211,7 +205,8 @@ def main(argv: list[str]) -> None:
         bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
                    file=sys.stderr)
     start = time.time()
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=FLAGS.batch_size or default_batch_size(),
+    batch_size = FLAGS.batch_size or rollout.default_batch_size(256)
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size,
                                trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
                                progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None)
     if bar:

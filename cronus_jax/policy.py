@@ -92,7 +92,7 @@ class Policy:
         self.instructions: list[str] | None = None
         self.steps = 0
 
-    def _prompt(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    def prompt(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         ids = [text.prompt_ids(i, self.tokenizer, self.prompt_format) for i in instructions]
         length = -(-max(len(x) for x in ids) // PROMPT_BUCKET) * PROMPT_BUCKET
         return text.pad_batch(ids, self.tokenizer.pad_id, length)
@@ -128,7 +128,7 @@ class Policy:
             self.fifo = cronus.fifo_reset(self.fifo, changed)
             self.ensemble = act.ensemble_reset(self.ensemble, changed)
         self.instructions = instructions
-        ids, mask = self._prompt(instructions)
+        ids, mask = self.prompt(instructions)
         rng = jax.random.fold_in(self.rng, self.steps)
         action, self.last_chunk, self.fifo, self.ensemble = self._step(
             self.params, self.fifo, self.ensemble, jnp.asarray(images), jnp.asarray(ids), jnp.asarray(mask), rng)

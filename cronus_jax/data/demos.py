@@ -34,11 +34,10 @@ def dataset_dir(root: Path, suite: str) -> Path | None:
 
 
 def _batch_size(episodes: int) -> int:
-    """One trial at a time on CPU, where batching slows MJX down (BENCHMARKS.md); elsewhere one batch with
-    room for the few trials an expert fails (spoon: 2 of 24)."""
-    import jax
+    """Off CPU, one batch with room for the few trials an expert fails (spoon: 2 of 24)."""
+    from cronus_jax.sim.rollout import default_batch_size
 
-    return 1 if jax.default_backend() == "cpu" else min(episodes + max(2, episodes // 4), 64)
+    return default_batch_size(min(episodes + max(2, episodes // 4), 64))
 
 
 def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, image_size: int, seed: int = 0,

@@ -104,7 +104,7 @@ class LoopState(NamedTuple):
 
 def prompt_table(policy: Policy, instructions: tuple[str, ...]) -> tuple[jax.Array, jax.Array]:
     """Token ids and masks of every instruction of a suite, (num_instructions, T)."""
-    ids, mask = policy._prompt(list(instructions))
+    ids, mask = policy.prompt(list(instructions))
     return jnp.asarray(ids), jnp.asarray(mask, bool)
 
 

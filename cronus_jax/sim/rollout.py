@@ -60,6 +60,12 @@ def random_policy(max_step: float = 0.03, max_turn: float = 0.1) -> BatchPolicy:
     return BatchPolicy(init=lambda b: jnp.zeros((b,)), step=step)
 
 
+def default_batch_size(elsewhere: int) -> int:
+    """Trials per compiled batch: 1 on CPU, where batching slows the MJX step down (BENCHMARKS.md), else
+    `elsewhere`."""
+    return 1 if jax.default_backend() == "cpu" else elsewhere
+
+
 def trial_keys(seed: int, trial_ids: jax.Array) -> jax.Array:
     """One key per trial from (seed, trial id): a rerun, or another policy, meets the same draws."""
     return jax.vmap(lambda t: jax.random.fold_in(jax.random.PRNGKey(seed), t))(trial_ids)
