@@ -2,6 +2,9 @@
 guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the device's physical floor.
 
     python bench/inference.py --variants qwen05b llama7b --batches 1 8 64 --out results.json
+    python bench/inference.py --variants tiny --batches 1 --iters 3        # CPU smoke run
+
+The last line printed is the whole result as one JSON object.
 
 Per variant and batch: median step latency over many timed steps after warm-up, steps/s, XLA's FLOP
 count of the step, peak device memory; and per device: measured copy bandwidth and bf16 matmul rate,
@@ -57,6 +60,16 @@ def device_ceilings() -> dict[str, float]:
     return {"bandwidth_bytes_per_s": 2 * n * 2 / t, "bf16_flops_per_s": 2 * size**3 / tm}
 
 
+def peak_memory_gib() -> float | None:
+    """Peak bytes in use on the first device, or None where the backend keeps no statistics (CPU)."""
+    peak = (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**30
+
+
+def gib(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
 def random_params(model: cronus.CronusVLA, dtype) -> dict:
     """N(0, 0.02) weights of the right shapes, drawn on the device directly in `dtype`."""
     shapes = cronus.abstract_params(model)
@@ -110,12 +123,11 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
             return action
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
-        stats = jax.devices()[0].memory_stats() or {}
         median = statistics.median(times)
         rows.append({"variant": variant, "batch": batch, "median_ms": 1e3 * median,
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
                      "steps_per_s": batch / median, "flops": flops, "weight_bytes": weight_bytes,
-                     "peak_memory_gib": stats.get("peak_bytes_in_use", float("nan")) / 2**30})
+                     "peak_memory_gib": peak_memory_gib()})
         print(json.dumps(rows[-1]), flush=True)
     del params
     return rows
@@ -140,10 +152,11 @@ def main() -> None:
     print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
-              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {r['peak_memory_gib']:9.2f}")
+              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9}")
+    result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
     if args.out:
-        Path(args.out).write_text(json.dumps({"device": device.device_kind, "jax": jax.__version__,
-                                              "ceilings": ceilings, "rows": rows}, indent=1))
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

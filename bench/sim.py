@@ -72,7 +72,11 @@ def main() -> None:
             print(json.dumps(row), flush=True)
     meta = {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(), "jax": jax.__version__,
             "python": platform.python_version()}
-    print(json.dumps(meta))
+    print(f"\n{'render':6} {'batch':>6} {'env steps/s':>12} {'physics steps/s':>16} {'first call s':>13}")
+    for r in rows:
+        print(f"{str(r['render']):6} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['physics_steps_per_s']:16.1f} "
+              f"{r['first_call_s']:13.1f}")
+    print(json.dumps({"meta": meta, "rows": rows}))
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"meta": meta, "rows": rows}, f, indent=1)

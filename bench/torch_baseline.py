@@ -262,8 +262,9 @@ def summary(times: list[float]) -> dict:
             "p90_ms": 1e3 * s[-len(s) // 10 - 1]}
 
 
-def peak_gib(device) -> float:
-    return torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
+def peak_gib(device) -> float | None:
+    """Peak allocated GiB, or None on CPU, where torch keeps no statistics (keeps the JSON strict)."""
+    return torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else None
 
 
 def reset_peak(device) -> None:
@@ -438,6 +439,9 @@ def matmul_rate(device) -> float:
 
 
 def print_table(rows: list[dict]) -> None:
+    def gib(value):  # peak memory is None on CPU
+        return "n/a" if value is None else f"{value:.2f}"
+
     print(f"\n{'variant':8} {'mode':8} {'batch':>5} {'median':>10} {'p10':>9} {'p90':>9} {'per s':>9} {'MFU':>6} "
           f"{'peak GiB':>9}")
     for r in rows:
@@ -447,10 +451,10 @@ def print_table(rows: list[dict]) -> None:
             print(f"{head} {r['error']}: {r['message'][:80]}")
         elif train:  # seconds, samples/s
             print(f"{head} {r['median_s']:9.3f}s {r['p10_s']:8.3f}s {r['p90_s']:8.3f}s {r['samples_per_s']:9.1f} "
-                  f"{r['mfu_measured_peak']:6.1%} {r['peak_memory_gib']:9.2f}")
+                  f"{r['mfu_measured_peak']:6.1%} {gib(r['peak_memory_gib']):>9}")
         else:  # milliseconds, steps/s
             print(f"{head} {r['median_ms']:8.2f}ms {r['p10_ms']:7.2f}ms {r['p90_ms']:7.2f}ms {r['steps_per_s']:9.1f} "
-                  f"{'':>6} {r['peak_memory_gib']:9.2f}")
+                  f"{'':>6} {gib(r['peak_memory_gib']):>9}")
 
 
 def main() -> None:

@@ -2,9 +2,11 @@
 device arrays, at several per-device batch sizes.
 
     python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
+    python bench/train_step.py --variant tiny --batches 2 --iters 2        # CPU smoke run
 
 Reports the median step time, samples/s, XLA's FLOP count of the step, MFU against the measured bf16
 matmul rate (and against the card's nominal dense bf16 peak, if given with --peak-tflops), and peak memory.
+The last line printed is the whole result as one JSON object.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import device_ceilings, timed  # noqa: E402
+from inference import device_ceilings, gib, peak_memory_gib, timed  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
@@ -82,15 +84,21 @@ def main() -> None:
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "median_s": median,
                "samples_per_s": config.data.batch_size / median, "flops": flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
-               "peak_memory_gib": (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use", float("nan")) / 2**30}
+               "peak_memory_gib": peak_memory_gib()}
         if args.peak_tflops:
             row["mfu_nominal_peak"] = flops / median / (args.peak_tflops * 1e12)
         rows.append(row)
         print(json.dumps(row), flush=True)
         del state
         holder.clear()
+    print(f"\n{'variant':8} {'stage':10} {'batch':>5} {'median s':>9} {'samples/s':>10} {'MFU':>6} {'peak GiB':>9}")
+    for r in rows:
+        print(f"{r['variant']:8} {r['stage']:10} {r['per_device_batch']:5d} {r['median_s']:9.4f} "
+              f"{r['samples_per_s']:10.1f} {r['mfu_measured_peak']:6.1%} {gib(r['peak_memory_gib']):>9}")
+    result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
     if args.out:
-        Path(args.out).write_text(json.dumps({"ceilings": ceilings, "rows": rows}, indent=1))
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

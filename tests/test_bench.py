@@ -1,0 +1,63 @@
+"""The GPU benchmark scripts run on CPU at the tiny config, as CI's smoke run: each prints a table and, as
+its last line, one strict JSON object whose rows carry the measured fields."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _reject_constant(name):
+    raise ValueError(f"non-standard JSON constant {name}")
+
+
+def run_bench(script: str, *args: str) -> dict:
+    """Runs bench/<script> and parses its last output line as strict JSON (no NaN or Infinity)."""
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / script), *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.strip().splitlines()
+    assert len(lines) > 2, done.stdout  # the table comes before the JSON line
+    return json.loads(lines[-1], parse_constant=_reject_constant)
+
+
+def _positive(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+def test_inference_bench_reports_latency_floors_and_flops():
+    result = run_bench("inference.py", "--variants", "tiny", "--batches", "1", "2", "--iters", "3")
+    assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
+    rows = result["rows"]
+    assert [(r["variant"], r["batch"]) for r in rows] == [("tiny", 1), ("tiny", 2)]
+    for r in rows:
+        assert all(_positive(r[k]) for k in ("median_ms", "steps_per_s", "flops", "weight_bytes",
+                                               "floor_ms_bytes", "floor_ms_flops"))
+        assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
+        assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
+    # Twice the batch is twice the arithmetic of one step; the weights read stay the same.
+    assert rows[1]["flops"] == pytest.approx(2 * rows[0]["flops"], rel=0.05)
+    assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
+
+
+def test_train_step_bench_reports_mfu():
+    result = run_bench("train_step.py", "--variant", "tiny", "--batches", "2", "--iters", "2")
+    (row,) = result["rows"]
+    assert (row["variant"], row["stage"], row["per_device_batch"]) == ("tiny", "post_train", 2)
+    assert _positive(row["median_s"]) and _positive(row["flops"])
+    assert row["samples_per_s"] == pytest.approx(2 / row["median_s"])
+    assert 0 < row["mfu_measured_peak"] < 1
+
+
+def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
+    result = run_bench("torch_baseline.py", "--variants", "tiny", "--batches", "1", "--modes", "eager", "--iters", "2")
+    (row,) = result["rows"]
+    assert (row["framework"], row["mode"], row["variant"], row["batch"]) == ("torch", "eager", "tiny", 1)
+    assert _positive(row["median_ms"]) and row["peak_memory_gib"] is None
