@@ -6,8 +6,8 @@ guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the 
 
 The last line printed is the whole result as one JSON object.
 
-Per variant and batch: median step latency over many timed steps after warm-up, steps/s, XLA's FLOP
-count of the step, peak device memory; and per device: measured copy bandwidth and bf16 matmul rate,
+Per variant and batch: median step latency over many timed steps after warm-up, steps/s, the step's
+matmul FLOPs counted from the weights (and XLA's own count beside it), peak device memory; and per device: measured copy bandwidth and bf16 matmul rate,
 from which the floors max(weight bytes / bandwidth, FLOPs / matmul rate) follow. Needs only jax and flax
 (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
 """
@@ -15,6 +15,7 @@ from which the floors max(weight bytes / bandwidth, FLOPs / matmul rate) follow.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import statistics
@@ -70,37 +71,74 @@ def gib(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
-def random_params(model: cronus.CronusVLA, dtype) -> dict:
-    """N(0, 0.02) weights of the right shapes, drawn on the device directly in `dtype`."""
-    shapes = cronus.abstract_params(model)
-    leaves, tree = jax.tree_util.tree_flatten(shapes)
-
-    @jax.jit
-    def draw(key):
-        keys = jax.random.split(key, len(leaves))
-        return [0.02 * jax.random.normal(k, s.shape, dtype) for k, s in zip(keys, leaves)]
-
-    return jax.tree_util.tree_unflatten(tree, draw(jax.random.key(0)))
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _scaled_normal(key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+    return 0.02 * jax.random.normal(key, shape, dtype)
 
 
-def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
-    """Bytes of the weights one step must read: all but the LM head (no logits at inference), SigLIP's
-    pooling head, and each encoder's last block and final norm (the feature is the second-to-last block)."""
+def random_params(model: cronus.CronusVLA, dtype=None) -> dict:
+    """N(0, 0.02) weights of the right shapes, drawn on the device directly in `dtype` (default: each
+    parameter's own). One small program per distinct shape: a single program drawing every leaf took XLA
+    minutes to compile."""
+    leaves, tree = jax.tree_util.tree_flatten(cronus.abstract_params(model))
+    keys = jax.random.split(jax.random.key(0), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [_scaled_normal(k, s.shape, dtype or s.dtype) for k, s in zip(keys, leaves)])
+
+
+def used_weights(params, config: CronusConfig):
+    """(component, leaf) for every weight one control step reads: all but the LM head (no logits at
+    inference), SigLIP's pooling head, and each encoder's last block and final norm (the feature is the
+    second-to-last block's). Components: dino, siglip, projector, llm, modulator, dit, uncondition."""
     last = {"dino": f"blocks_{config.dino.depth - 1}", "siglip": f"blocks_{config.siglip.depth - 1}"}
-    total = 0
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         keys = [getattr(k, "key", "") for k in path]
         vit = keys[3] if keys[2:3] == ["vision"] else None
         if "lm_head" in keys or "attn_pool" in keys or (vit and keys[4] in (last[vit], "norm")):
             continue
-        total += math.prod(leaf.shape) * dtype_bytes
-    return total
+        component = vit or (keys[2] if keys[1] == "backbone" else keys[1])
+        yield component, keys[-1], leaf
+
+
+def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
+    return sum(math.prod(leaf.shape) * dtype_bytes for _, _, leaf in used_weights(params, config))
+
+
+def forward_flops(params, config: CronusConfig, text_tokens: int) -> tuple[float, float]:
+    """Forward FLOPs of one frame through the backbone (both encoders to their feature block, projector,
+    LLM over patches + text) and of one DiT evaluation for one row (chunk + condition token; the small
+    modulator rides along): 2 x weights x tokens for every matmul weight, plus the attention scores
+    (4 x tokens^2 x width per layer) of the encoders and the LLM. XLA's own count cannot serve: it
+    counts a while loop's body once (the DDIM scan), and on the GPU it also missed most of the backbone
+    (it gave 1.25x, not 8x, batch 1's FLOPs at batch 8). On CPU the training step's count agrees with XLA's
+    within 10% (tests/test_bench.py)."""
+    c, p = config, config.dino.num_patches
+    tokens = {"dino": p + c.dino.num_prefix_tokens, "siglip": p + c.siglip.num_prefix_tokens, "projector": p,
+              "llm": p + text_tokens, "modulator": c.decoder.chunk_length + 1, "dit": c.decoder.chunk_length + 1}
+    frame = head = 0.0
+    for component, name, leaf in used_weights(params, config):
+        if name == "kernel" and leaf.ndim >= 2:
+            flops = 2 * tokens[component] * leaf.size
+            if component in ("modulator", "dit"):
+                head += flops
+            else:
+                frame += flops
+    frame += sum(4 * tokens[n] ** 2 * vit.width * (vit.depth - 1) for n, vit in (("dino", c.dino), ("siglip", c.siglip)))
+    frame += 4 * tokens["llm"] ** 2 * c.llm.width * c.llm.depth
+    return frame, head
+
+
+def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens: int = PROMPT_TOKENS) -> float:
+    """One control step: the current frame's backbone pass, then both guidance rows at every DDIM step."""
+    frame, head = forward_flops(params, config, prompt_tokens)
+    return float(batch * (frame + 2 * config.diffusion.sample_steps * head))
 
 
 def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
     model = cronus.CronusVLA(config, dtype=jnp.bfloat16)
-    params = random_params(model, jnp.bfloat16)
+    start = time.perf_counter()
+    params = jax.block_until_ready(random_params(model, jnp.bfloat16))
+    print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(params, config, 2)
     rows = []
     for batch in batches:
@@ -112,10 +150,12 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
         ensemble = act.ensemble_init(batch, 7, config.decoder.chunk_length, config.decoder.action_dim)
         step = jax.jit(lambda p, f, e, x, i, m, r: policy.control_step(model, p, f, e, x, i, m, r),
                        donate_argnums=(1, 2))
+        start = time.perf_counter()
         compiled = step.lower(params, fifo, ensemble, images, ids, mask, jax.random.key(3)).compile()
+        print(f"# {variant} batch {batch}: compiled in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
-        flops = float(cost.get("flops", float("nan")))
+        xla_flops = float(cost.get("flops", float("nan")))
         state = {"fifo": fifo, "ensemble": ensemble}
 
         def run(p, x, i, m, r):
@@ -126,7 +166,8 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
         median = statistics.median(times)
         rows.append({"variant": variant, "batch": batch, "median_ms": 1e3 * median,
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
-                     "steps_per_s": batch / median, "flops": flops, "weight_bytes": weight_bytes,
+                     "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
+                     "xla_flops": xla_flops, "weight_bytes": weight_bytes,
                      "peak_memory_gib": peak_memory_gib()})
         print(json.dumps(rows[-1]), flush=True)
     del params

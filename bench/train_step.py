@@ -4,8 +4,9 @@ device arrays, at several per-device batch sizes.
     python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
     python bench/train_step.py --variant tiny --batches 2 --iters 2        # CPU smoke run
 
-Reports the median step time, samples/s, XLA's FLOP count of the step, MFU against the measured bf16
-matmul rate (and against the card's nominal dense bf16 peak, if given with --peak-tflops), and peak memory.
+Reports the median step time, samples/s, the step's matmul FLOPs counted from the weights (XLA's count
+beside it), MFU against the measured bf16 matmul rate (and against the card's nominal dense bf16 peak, if
+given with --peak-tflops), and peak memory.
 The last line printed is the whole result as one JSON object.
 """
 
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import device_ceilings, gib, peak_memory_gib, timed  # noqa: E402
+from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
@@ -30,9 +31,23 @@ from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.sharding import put_batch  # noqa: E402
 
 
+TEXT_TOKENS = 64  # prompt (and, at stage 1, action) tokens of the synthetic batch
+
+
+def analytic_train_flops(params, config, stage: str, batch: int) -> float:
+    """Matmul and attention FLOPs of one training step (`inference.forward_flops`): 3 x forward for passes
+    with gradients, 1 x for the past frames' backbone forward (no gradient), the DiT at each of its repeated
+    noise draws; stage 1 adds the LM head over every text position instead of the DiT."""
+    c = config
+    frame, head = forward_flops(params, c, TEXT_TOKENS)
+    if stage == "pretrain":
+        return float(batch * 3 * (frame + 2 * TEXT_TOKENS * c.llm.vocab_size * c.llm.width))
+    return float(batch * (3 * frame + c.num_past_frames * frame + 3 * c.diffusion.repeated_steps * head))
+
+
 def synthetic_batch(stage: str, model, batch: int):
     """Random device arrays in the layout of cronus.PostTrainBatch / PretrainBatch."""
-    s, t = model.image_size, 64
+    s, t = model.image_size, TEXT_TOKENS
     key = jax.random.key(0)
     ids = jax.random.randint(key, (batch, t), 0, 1000)
     mask = jnp.ones((batch, t), bool)
@@ -65,11 +80,13 @@ def main() -> None:
         config.train.remat = args.remat
         try:
             s = setup(config)
-            state = jax.jit(s.make_state, out_shardings=s.state_shardings)(None)
+            # Random weights, not the model's initialisers: XLA takes minutes to compile those at this size.
+            state = jax.jit(s.make_state, out_shardings=s.state_shardings)(random_params(s.model))
             data = put_batch(s.mesh, jax.device_get(synthetic_batch(args.stage, s.plan.model_config, config.data.batch_size)))
             compiled = s.step_fn.lower(state, data).compile()
             cost = compiled.cost_analysis()
-            flops = float((cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")))
+            xla_flops = float((cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")))
+            flops = analytic_train_flops(state.params, s.plan.model_config, args.stage, config.data.batch_size)
             holder = {"state": state}
 
             def step(d):
@@ -82,7 +99,7 @@ def main() -> None:
             break
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "median_s": median,
-               "samples_per_s": config.data.batch_size / median, "flops": flops,
+               "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
                "peak_memory_gib": peak_memory_gib()}
         if args.peak_tflops:

@@ -38,11 +38,13 @@ def test_inference_bench_reports_latency_floors_and_flops():
     rows = result["rows"]
     assert [(r["variant"], r["batch"]) for r in rows] == [("tiny", 1), ("tiny", 2)]
     for r in rows:
-        assert all(_positive(r[k]) for k in ("median_ms", "steps_per_s", "flops", "weight_bytes",
+        assert all(_positive(r[k]) for k in ("median_ms", "steps_per_s", "flops", "xla_flops", "weight_bytes",
                                                "floor_ms_bytes", "floor_ms_flops"))
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
         assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
-    # Twice the batch is twice the arithmetic of one step; the weights read stay the same.
+    # Twice the batch is twice the arithmetic of one step; the weights read stay the same. XLA counts the
+    # DDIM loop's body once, so the counted FLOPs exceed its figure.
+    assert all(r["flops"] > r["xla_flops"] for r in rows)
     assert rows[1]["flops"] == pytest.approx(2 * rows[0]["flops"], rel=0.05)
     assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
 
@@ -54,6 +56,9 @@ def test_train_step_bench_reports_mfu():
     assert _positive(row["median_s"]) and _positive(row["flops"])
     assert row["samples_per_s"] == pytest.approx(2 / row["median_s"])
     assert 0 < row["mfu_measured_peak"] < 1
+    # The MFU numerator is counted from the weights; on CPU, XLA's count of the same step (which has no
+    # loops to undercount) is the independent check. Elementwise work makes XLA's a little higher.
+    assert 0.85 < row["flops"] / row["xla_flops"] < 1.05
 
 
 def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
