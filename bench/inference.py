@@ -7,8 +7,9 @@ guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the 
 The last line printed is the whole result as one JSON object.
 
 Per variant and batch: median step latency over many timed steps after warm-up, steps/s, the step's
-matmul FLOPs counted from the weights (and XLA's own count beside it), peak device memory; and per device: measured copy bandwidth and bf16 matmul rate,
-from which the floors max(weight bytes / bandwidth, FLOPs / matmul rate) follow. Needs only jax and flax
+matmul FLOPs counted from the weights (XLA's own count beside it), peak device memory; and per device:
+measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes / bandwidth, FLOPs /
+matmul rate) follow. Needs only jax and flax
 (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
 """
 
@@ -82,11 +83,12 @@ def random_params(model: cronus.CronusVLA, dtype=None) -> dict:
     minutes to compile."""
     leaves, tree = jax.tree_util.tree_flatten(cronus.abstract_params(model))
     keys = jax.random.split(jax.random.key(0), len(leaves))
-    return jax.tree_util.tree_unflatten(tree, [_scaled_normal(k, s.shape, dtype or s.dtype) for k, s in zip(keys, leaves)])
+    drawn = [_scaled_normal(k, s.shape, dtype or s.dtype) for k, s in zip(keys, leaves)]
+    return jax.tree_util.tree_unflatten(tree, drawn)
 
 
 def used_weights(params, config: CronusConfig):
-    """(component, leaf) for every weight one control step reads: all but the LM head (no logits at
+    """(component, name, leaf) for every weight one control step reads: all but the LM head (no logits at
     inference), SigLIP's pooling head, and each encoder's last block and final norm (the feature is the
     second-to-last block's). Components: dino, siglip, projector, llm, modulator, dit, uncondition."""
     last = {"dino": f"blocks_{config.dino.depth - 1}", "siglip": f"blocks_{config.siglip.depth - 1}"}
@@ -122,7 +124,8 @@ def forward_flops(params, config: CronusConfig, text_tokens: int) -> tuple[float
                 head += flops
             else:
                 frame += flops
-    frame += sum(4 * tokens[n] ** 2 * vit.width * (vit.depth - 1) for n, vit in (("dino", c.dino), ("siglip", c.siglip)))
+    for name, vit in (("dino", c.dino), ("siglip", c.siglip)):  # every block up to the feature block
+        frame += 4 * tokens[name] ** 2 * vit.width * (vit.depth - 1)
     frame += 4 * tokens["llm"] ** 2 * c.llm.width * c.llm.depth
     return frame, head
 
@@ -152,7 +155,8 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
                        donate_argnums=(1, 2))
         start = time.perf_counter()
         compiled = step.lower(params, fifo, ensemble, images, ids, mask, jax.random.key(3)).compile()
-        print(f"# {variant} batch {batch}: compiled in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
+        compile_s = time.perf_counter() - start
+        print(f"# {variant} batch {batch}: compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         xla_flops = float(cost.get("flops", float("nan")))
