@@ -4,9 +4,9 @@ device arrays, at several per-device batch sizes.
     python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
     python bench/train_step.py --variant tiny --batches 2 --iters 2        # CPU smoke run
 
-Reports the median step time, samples/s, the step's matmul FLOPs counted from the weights (XLA's count
-beside it), MFU against the measured bf16 matmul rate (and against the card's nominal dense bf16 peak, if
-given with --peak-tflops), and peak memory.
+Reports the step's compilation time, the median step time, samples/s, the step's matmul FLOPs counted from
+the weights (XLA's count beside it), MFU against the measured bf16 matmul rate (and against the card's
+nominal dense bf16 peak, if given with --peak-tflops), and peak memory.
 The last line printed is the whole result as one JSON object.
 """
 
@@ -16,6 +16,7 @@ import argparse
 import json
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -83,7 +84,9 @@ def main() -> None:
             # Random weights, not the model's initialisers: XLA takes minutes to compile those at this size.
             state = jax.jit(s.make_state, out_shardings=s.state_shardings)(random_params(s.model))
             data = put_batch(s.mesh, jax.device_get(synthetic_batch(args.stage, s.plan.model_config, config.data.batch_size)))
+            start = time.perf_counter()
             compiled = s.step_fn.lower(state, data).compile()
+            compile_s = time.perf_counter() - start
             cost = compiled.cost_analysis()
             xla_flops = float((cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")))
             flops = analytic_train_flops(state.params, s.plan.model_config, args.stage, config.data.batch_size)
@@ -98,7 +101,8 @@ def main() -> None:
             print(json.dumps({"batch": batch, "error": type(e).__name__, "message": str(e)[:300]}), flush=True)
             break
         median = statistics.median(times)
-        row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "median_s": median,
+        row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch,
+               "compile_s": compile_s, "median_s": median,
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
                "peak_memory_gib": peak_memory_gib()}

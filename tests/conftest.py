@@ -10,9 +10,10 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
+from cronus_jax.cli import enable_compilation_cache  # noqa: E402
+
 jax.config.update("jax_default_matmul_precision", "highest")
-jax.config.update("jax_compilation_cache_dir", os.environ.get("CRONUS_JAX_CACHE", os.path.expanduser("~/.cache/cronus_jax/jax")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+enable_compilation_cache(min_compile_time_s=0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 

@@ -125,3 +125,29 @@ def test_runtime_imports_no_torch_transformers_or_timm():
     out = _run("-c", code)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+COMPILE_SOMETHING = """
+from cronus_jax.cli import enable_compilation_cache
+print(enable_compilation_cache(min_compile_time_s=0))
+import jax, jax.numpy as jnp
+jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((64, 64))).block_until_ready()
+"""
+
+
+@pytest.mark.parametrize("setting", ["dir", "off"])
+def test_commands_keep_compiled_programs_in_the_cache_directory(tmp_path, setting):
+    """train.py and eval.py (through cli.run) store compiled programs in $CRONUS_JAX_CACHE, so a rerun
+    skips XLA; CRONUS_JAX_CACHE=off stores nothing."""
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(CRONUS_JAX_CACHE=str(cache) if setting == "dir" else "off", JAX_PLATFORMS="cpu", HOME=str(tmp_path))
+    done = subprocess.run([sys.executable, "-c", COMPILE_SOMETHING], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    if setting == "dir":
+        assert done.stdout.split()[0] == str(cache)
+        assert any(cache.iterdir()), "no compiled program was written"
+    else:
+        assert done.stdout.split()[0] == "None"
+        assert not cache.exists() and not (tmp_path / ".cache").exists()
