@@ -137,8 +137,8 @@ jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((64, 64))).block_until_ready()
 
 @pytest.mark.parametrize("setting", ["dir", "off"])
 def test_commands_keep_compiled_programs_in_the_cache_directory(tmp_path, setting):
-    """train.py and eval.py (through cli.run) store compiled programs in $CRONUS_JAX_CACHE, so a rerun
-    skips XLA; CRONUS_JAX_CACHE=off stores nothing."""
+    """`enable_compilation_cache`, which cli.run calls for train.py and eval.py, stores compiled programs in
+    $CRONUS_JAX_CACHE, so a rerun skips XLA; CRONUS_JAX_CACHE=off stores nothing."""
     cache = tmp_path / "cache"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(CRONUS_JAX_CACHE=str(cache) if setting == "dir" else "off", JAX_PLATFORMS="cpu", HOME=str(tmp_path))
