@@ -143,8 +143,7 @@ def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, ou
     else:
         key = "delivered"
     sub = None if extra is None else {k: _take(v, chosen) for k, v in extra.items()}
-    batch_size = FLAGS.batch_size or rollout.default_batch_size(256)
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size,
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size(),
                                trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]), record=(key,), extra=sub,
                                max_steps=FLAGS.max_steps or None)
     paths = []
@@ -155,6 +154,11 @@ def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, ou
         paths.append(str(write_video(result[key][row, :steps], f"{out}/videos/{name}.{FLAGS.video_format}",
                                      fps=env.task.robot.control_hz)))
     return paths
+
+
+def batch_size() -> int:
+    """--batch_size, or the backend's default when it is 0."""
+    return FLAGS.batch_size or rollout.default_batch_size(256)
 
 
 def pick_video_runs(runs: list[dict], count: int) -> list[int]:
@@ -205,8 +209,7 @@ def main(argv: list[str]) -> None:
         bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
                    file=sys.stderr)
     start = time.time()
-    batch_size = FLAGS.batch_size or rollout.default_batch_size(256)
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size,
+    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size(),
                                trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
                                progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None)
     if bar:

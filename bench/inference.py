@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import math
 import statistics
 import sys
 import time
@@ -102,7 +101,7 @@ def used_weights(params, config: CronusConfig):
 
 
 def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
-    return sum(math.prod(leaf.shape) * dtype_bytes for _, _, leaf in used_weights(params, config))
+    return sum(leaf.size * dtype_bytes for _, _, leaf in used_weights(params, config))
 
 
 def forward_flops(params, config: CronusConfig, text_tokens: int) -> tuple[float, float]:

@@ -39,11 +39,10 @@ def analytic_train_flops(params, config, stage: str, batch: int) -> float:
     """Matmul and attention FLOPs of one training step (`inference.forward_flops`): 3 x forward for passes
     with gradients, 1 x for the past frames' backbone forward (no gradient), the DiT at each of its repeated
     noise draws; stage 1 adds the LM head over every text position instead of the DiT."""
-    c = config
-    frame, head = forward_flops(params, c, TEXT_TOKENS)
+    frame, head = forward_flops(params, config, TEXT_TOKENS)
     if stage == "pretrain":
-        return float(batch * 3 * (frame + 2 * TEXT_TOKENS * c.llm.vocab_size * c.llm.width))
-    return float(batch * (3 * frame + c.num_past_frames * frame + 3 * c.diffusion.repeated_steps * head))
+        return float(batch * 3 * (frame + 2 * TEXT_TOKENS * config.llm.vocab_size * config.llm.width))
+    return float(batch * (3 * frame + config.num_past_frames * frame + 3 * config.diffusion.repeated_steps * head))
 
 
 def synthetic_batch(stage: str, model, batch: int):
