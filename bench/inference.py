@@ -135,7 +135,19 @@ def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens:
     return float(batch * (frame + 2 * config.diffusion.sample_steps * head))
 
 
-def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
+def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int) -> dict[str, float]:
+    """Median ms of the step's two halves, each jitted alone: the current frame's backbone pass, and DDIM
+    with guidance over a feature chunk (what the step costs besides: FIFO, ensemble, dispatch)."""
+    backbone = jax.jit(lambda p, x, i, m: model.apply(p, cronus.to_unit_pixels(x), i, m,
+                                                      method=cronus.CronusVLA.features))
+    chunk = jnp.zeros((images.shape[0], model.config.num_frames, model.config.llm.width), jnp.bfloat16)
+    sampler = jax.jit(lambda p, c, r: cronus.sample_actions(model, p, c, r, unroll=unroll))
+    return {"backbone_ms": 1e3 * statistics.median(timed(backbone, params, images, ids, mask, iters=iters)),
+            "sampler_ms": 1e3 * statistics.median(timed(sampler, params, chunk, jax.random.key(4), iters=iters))}
+
+
+def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False
+                  ) -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
     model = cronus.CronusVLA(config, dtype=jnp.bfloat16)
     start = time.perf_counter()
@@ -150,7 +162,7 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
         fifo = cronus.fifo_init(batch, config, jnp.bfloat16)
         ensemble = act.ensemble_init(batch, 7, config.decoder.chunk_length, config.decoder.action_dim)
-        step = jax.jit(lambda p, f, e, x, i, m, r: policy.control_step(model, p, f, e, x, i, m, r),
+        step = jax.jit(lambda p, f, e, x, i, m, r: policy.control_step(model, p, f, e, x, i, m, r, unroll=unroll),
                        donate_argnums=(1, 2))
         start = time.perf_counter()
         compiled = step.lower(params, fifo, ensemble, images, ids, mask, jax.random.key(3)).compile()
@@ -167,11 +179,13 @@ def bench_variant(variant: str, batches: list[int], iters: int) -> list[dict]:
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median = statistics.median(times)
-        rows.append({"variant": variant, "batch": batch, "median_ms": 1e3 * median,
+        rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "median_ms": 1e3 * median,
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
                      "peak_memory_gib": peak_memory_gib()})
+        if parts:
+            rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters))
         print(json.dumps(rows[-1]), flush=True)
     del params
     return rows
@@ -182,6 +196,8 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["qwen05b", "llama7b"])
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--iters", type=int, default=30)
+    parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
+    parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
@@ -189,7 +205,7 @@ def main() -> None:
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
-        rows += bench_variant(variant, args.batches, args.iters)
+        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

@@ -35,9 +35,10 @@ def test_ddim_ten_steps_matches_diffusers():
         eps = torch.from_numpy(_eps(x_ref.numpy(), int(t)))
         x_ref = ref.step(eps, t, x_ref, eta=0.0).prev_sample
 
-    out = diffusion.ddim_sample(lambda x, t: _eps(x, t[:, None, None].astype(jnp.float32), jnp),
-                                ours, jnp.asarray(x0))
-    np.testing.assert_allclose(np.asarray(out), x_ref.numpy(), rtol=1e-4, atol=1e-4)
+    eps_fn = lambda x, t: _eps(x, t[:, None, None].astype(jnp.float32), jnp)  # noqa: E731
+    for unroll in (False, True):  # the while loop and the straight-line form give the same chain
+        out = diffusion.ddim_sample(eps_fn, ours, jnp.asarray(x0), unroll=unroll)
+        np.testing.assert_allclose(np.asarray(out), x_ref.numpy(), rtol=1e-4, atol=1e-4, err_msg=f"unroll={unroll}")
 
 
 def test_ddpm_step_matches_diffusers_with_the_same_noise():

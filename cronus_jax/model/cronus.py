@@ -214,14 +214,14 @@ def pretrain_loss(model: CronusVLA, params: Params, batch: PretrainBatch
 
 def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, rng: jax.Array, *,
                    sample_steps: int | None = None, guidance_scale: float | None = None,
-                   guided_steps: int | None = None) -> jax.Array:
+                   guided_steps: int | None = None, unroll: bool = False) -> jax.Array:
     """DDIM with classifier-free guidance: feature chunk (B, M, D) -> normalised actions (B, K, A).
 
     The conditional and unconditional predictions share one batched DiT call. Guidance covers the whole
     chunk unless `guided_steps` is set: then only the first `guided_steps` actions of the chunk are guided
     and the rest use the conditional prediction alone. The release does that with
     `guided_steps = action_dim`, because its DiT splits its output on the chunk axis where it meant the
-    channel axis (`release_guided_steps`).
+    channel axis (`release_guided_steps`). `unroll`: see `diffusion.ddim_sample`.
     """
     c = model.config
     steps = c.diffusion.sample_steps if sample_steps is None else sample_steps
@@ -241,7 +241,7 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
 
     k_init, k_eta = jax.random.split(rng)
     noise = jax.random.normal(k_init, (b, c.decoder.chunk_length, c.decoder.action_dim), jnp.float32)
-    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, k_eta)
+    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, k_eta, unroll)
 
 
 def release_guided_steps(config: CronusConfig) -> int:

@@ -103,7 +103,8 @@ def ddpm_step(schedule: Schedule, x: jax.Array, i: jax.Array, eps: jax.Array, no
     return mean + jnp.where(i > 0, std, 0.0) * noise
 
 
-def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array) -> jax.Array:
+def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array, unroll: bool = False
+            ) -> jax.Array:
     b = noise.shape[0]
 
     def body(x, i):
@@ -111,17 +112,19 @@ def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.
         fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
         return step(schedule, x, i, eps, fresh), None
 
-    x, _ = jax.lax.scan(body, noise, jnp.arange(int(schedule.betas.shape[0]) - 1, -1, -1))
+    x, _ = jax.lax.scan(body, noise, jnp.arange(int(schedule.betas.shape[0]) - 1, -1, -1), unroll=unroll)
     return x
 
 
 def ddim_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, eta: float = 0.0,
-                rng: jax.Array | None = None) -> jax.Array:
-    """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`). No clipping."""
+                rng: jax.Array | None = None, unroll: bool = False) -> jax.Array:
+    """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`). No clipping.
+    `unroll` writes the steps out as straight-line code instead of a while loop (same values; on the GPU a
+    loop-free program can be captured whole as one CUDA graph)."""
     if eta > 0 and rng is None:
         raise ValueError("ddim_sample with eta > 0 needs an rng key.")
     step = lambda s, x, i, eps, fresh: ddim_step(s, x, i, eps, eta, fresh if eta > 0 else None)  # noqa: E731
-    return _sample(step, eps_fn, schedule, noise, jax.random.key(0) if rng is None else rng)
+    return _sample(step, eps_fn, schedule, noise, jax.random.key(0) if rng is None else rng, unroll)
 
 
 def ddpm_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array) -> jax.Array:
