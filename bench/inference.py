@@ -146,10 +146,10 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int) ->
             "sampler_ms": 1e3 * statistics.median(timed(sampler, params, chunk, jax.random.key(4), iters=iters))}
 
 
-def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False
-                  ) -> list[dict]:
+def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
+                  attention: str = "xla") -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
-    model = cronus.CronusVLA(config, dtype=jnp.bfloat16)
+    model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention)
     start = time.perf_counter()
     params = jax.block_until_ready(random_params(model, jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
@@ -179,7 +179,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median = statistics.median(times)
-        rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "median_ms": 1e3 * median,
+        rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
+                     "median_ms": 1e3 * median,
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
@@ -198,6 +199,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
+    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"))
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
@@ -205,7 +207,7 @@ def main() -> None:
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
-        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts)
+        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

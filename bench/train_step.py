@@ -66,6 +66,7 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--remat", action="store_true")
+    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"))
     parser.add_argument("--peak-tflops", type=float, default=None)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -78,6 +79,7 @@ def main() -> None:
             config.model.num_past_frames = 0
         config.data.batch_size = batch * jax.device_count()
         config.train.remat = args.remat
+        config.train.attention = args.attention
         try:
             s = setup(config)
             # Random weights, not the model's initialisers: XLA takes minutes to compile those at this size.
@@ -100,7 +102,7 @@ def main() -> None:
             print(json.dumps({"batch": batch, "error": type(e).__name__, "message": str(e)[:300]}), flush=True)
             break
         median = statistics.median(times)
-        row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch,
+        row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
                "compile_s": compile_s, "median_s": median,
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],

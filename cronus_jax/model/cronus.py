@@ -18,7 +18,7 @@ from cronus_jax.model import diffusion
 from cronus_jax.model.backbone import Backbone
 from cronus_jax.model.config import CronusConfig
 from cronus_jax.model.dit import DiT
-from cronus_jax.model.layers import Dtype
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype
 from cronus_jax.model.modulator import Modulator
 
 Params = Any
@@ -26,15 +26,20 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 
 
 class CronusVLA(nn.Module):
+    """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16)."""
+
     config: CronusConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    attention_impl: str = "xla"
 
     def setup(self):
         c = self.config
-        self.backbone = Backbone(c, self.dtype, self.remat, name="backbone")
+        if self.attention_impl not in ATTENTION_IMPLEMENTATIONS:
+            raise ValueError(f"attention_impl {self.attention_impl!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
-        self.dit = DiT(c.decoder, self.dtype, self.remat, name="dit")
+        self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, name="dit")
         self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
 
     def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:

@@ -42,6 +42,7 @@ class TimestepEmbedder(nn.Module):
 class DiTBlock(nn.Module):
     config: DecoderConfig
     dtype: Dtype = jnp.float32
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
@@ -50,8 +51,9 @@ class DiTBlock(nn.Module):
         def norm(name: str) -> nn.LayerNorm:
             return nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name=name)
 
-        x = x + MultiHeadAttention(c.heads, self.dtype, xavier, name="attn")(norm("norm1")(x))
-        x = x + MultiHeadAttention(c.heads, self.dtype, xavier, name="cross_attn")(norm("norm2")(x), context)
+        attn = lambda name: MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, name=name)  # noqa: E731
+        x = x + attn("attn")(norm("norm1")(x))
+        x = x + attn("cross_attn")(norm("norm2")(x), context)
         hidden = int(c.width * c.mlp_ratio)
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
@@ -60,6 +62,7 @@ class DiT(nn.Module):
     config: DecoderConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array) -> jax.Array:
@@ -74,7 +77,7 @@ class DiT(nn.Module):
         block = nn.remat(DiTBlock) if self.remat else DiTBlock
         context = context.astype(self.dtype)
         for i in range(c.depth):
-            x = block(c, self.dtype, name=f"blocks_{i}")(x, context)
+            x = block(c, self.dtype, self.attention_impl, name=f"blocks_{i}")(x, context)
         x = nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name="final_norm")(x)
         out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
         return out[:, 1:].astype(jnp.float32)

@@ -12,14 +12,18 @@ Dtype = Any
 dense_init = nn.initializers.truncated_normal(stddev=0.02)
 
 
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | None = None,
-              is_causal: bool = False) -> jax.Array:
+              is_causal: bool = False, implementation: str = "xla") -> jax.Array:
     """Scaled dot-product attention on (B, T, heads, head_dim) arrays; K/V may have fewer heads (GQA).
 
-    `jax.nn.dot_product_attention` picks the fused cuDNN kernel on GPU where it applies and XLA's
-    otherwise; the softmax runs in float32 whatever the input dtype.
+    `implementation`: "xla" (any backend; the softmax runs in float32) or "cudnn" (NVIDIA GPUs only,
+    bf16/fp16: cuDNN's fused flash-attention kernel). `jax.nn.dot_product_attention` itself defaults to
+    XLA's, so the fused kernel is only used when asked for.
     """
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal)
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, implementation=implementation)
 
 
 class Mlp(nn.Module):
@@ -44,6 +48,7 @@ class MultiHeadAttention(nn.Module):
     heads: int
     dtype: Dtype = jnp.float32
     kernel_init: Any = dense_init
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None = None) -> jax.Array:
@@ -60,7 +65,7 @@ class MultiHeadAttention(nn.Module):
             q = dense(width, "q")(x).reshape(b, t, self.heads, head_dim)
             kv = dense(2 * width, "kv")(context)
             k, v = jnp.split(kv.reshape(b, context.shape[1], 2 * self.heads, head_dim), 2, axis=2)
-        out = attention(q, k, v).reshape(b, t, width)
+        out = attention(q, k, v, implementation=self.attention_impl).reshape(b, t, width)
         return dense(width, "proj")(out)
 
 

@@ -46,6 +46,7 @@ def apply_rotary(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 class DecoderLayer(nn.Module):
     config: LLMConfig
     dtype: Dtype = jnp.float32
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, key_mask: jax.Array) -> jax.Array:
@@ -60,7 +61,7 @@ class DecoderLayer(nn.Module):
         k = proj(c.kv_heads * c.head_dim, "k_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
         v = proj(c.kv_heads * c.head_dim, "v_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
         q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
-        attn = attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=True)
+        attn = attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=True, implementation=self.attention_impl)
         x = x + proj(c.width, "o_proj", False)(attn.reshape(b, t, c.heads * c.head_dim))
 
         h = RMSNorm(c.norm_eps, self.dtype, name="post_attention_layernorm")(x)
@@ -73,12 +74,13 @@ class CausalLM(nn.Module):
     config: LLMConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    attention_impl: str = "xla"
 
     def setup(self):
         c = self.config
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
         layer = nn.remat(DecoderLayer) if self.remat else DecoderLayer
-        self.layers = [layer(c, self.dtype, name=f"layers_{i}") for i in range(c.depth)]
+        self.layers = [layer(c, self.dtype, self.attention_impl, name=f"layers_{i}") for i in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
         if not c.tie_embeddings:
             self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, kernel_init=dense_init,

@@ -17,6 +17,7 @@ from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, 
 class ViTBlock(nn.Module):
     config: ViTConfig
     dtype: Dtype = jnp.float32
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -26,7 +27,7 @@ class ViTBlock(nn.Module):
             return LayerScale(c.layer_scale, name=name)(y) if c.layer_scale is not None else y
 
         h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm1")(x)
-        x = x + residual(MultiHeadAttention(c.heads, self.dtype, name="attn")(h), "ls1")
+        x = x + residual(MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")(h), "ls1")
         h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm2")(x)
         return x + residual(Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h), "ls2")
 
@@ -41,13 +42,14 @@ class AttentionPool(nn.Module):
 
     config: ViTConfig
     dtype: Dtype = jnp.float32
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c = self.config
         latent = self.param("latent", dense_init, (1, 1, c.width))
         latent = jnp.broadcast_to(latent.astype(x.dtype), (x.shape[0], 1, c.width))
-        y = MultiHeadAttention(c.heads, self.dtype, name="attn")(latent, context=x)
+        y = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")(latent, context=x)
         h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm")(y)
         return (y + Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h))[:, 0]
 
@@ -58,6 +60,7 @@ class ViT(nn.Module):
     config: ViTConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
@@ -86,12 +89,12 @@ class ViT(nn.Module):
         feature_index = c.feature_block % c.depth
         feature = None
         for i in range(c.depth):
-            x = block(c, self.dtype, name=f"blocks_{i}")(x)
+            x = block(c, self.dtype, self.attention_impl, name=f"blocks_{i}")(x)
             if i == feature_index:
                 feature = x[:, c.num_prefix_tokens:]
         x = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm")(x)
         if c.attention_pool:
-            AttentionPool(c, self.dtype, name="attn_pool")(x)
+            AttentionPool(c, self.dtype, self.attention_impl, name="attn_pool")(x)
         return feature
 
 
@@ -102,9 +105,10 @@ class FusedFeaturizer(nn.Module):
     siglip: ViTConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    attention_impl: str = "xla"
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
-        dino = ViT(self.dino, self.dtype, self.remat, name="dino")(pixels)
-        siglip = ViT(self.siglip, self.dtype, self.remat, name="siglip")(pixels)
+        dino = ViT(self.dino, self.dtype, self.remat, self.attention_impl, name="dino")(pixels)
+        siglip = ViT(self.siglip, self.dtype, self.remat, self.attention_impl, name="siglip")(pixels)
         return jnp.concatenate([dino, siglip], axis=-1)

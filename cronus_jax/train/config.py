@@ -62,6 +62,7 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.train.steps = steps
     c.train.precision = "bfloat16"
     c.train.remat = False
+    c.train.attention = "xla"  # or "cudnn": cuDNN's fused attention on NVIDIA GPUs (bf16)
     c.train.log_every = 10
     c.train.checkpoint_every = 1000
     c.train.keep_last = 3

@@ -19,6 +19,7 @@ import numpy as np
 
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS
 from cronus_jax.train import checkpoint, optim, sharding
 from cronus_jax.train.state import STAGES, TrainState, init_state, train_step
 
@@ -58,6 +59,10 @@ def plan(config: Any) -> Plan:
     devices, processes = jax.device_count(), jax.process_count()
     if batch < 1 or batch % devices:
         raise ConfigError(f"data.batch_size={batch} must be a positive multiple of the {devices} devices.")
+    if config.train.attention not in ATTENTION_IMPLEMENTATIONS:
+        raise ConfigError(f"train.attention={config.train.attention!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+    if config.train.attention == "cudnn" and (jax.default_backend() != "gpu" or config.train.precision == "float32"):
+        raise ConfigError("train.attention='cudnn' needs an NVIDIA GPU and train.precision=bfloat16; use 'xla'.")
     for key in ("log_every", "checkpoint_every", "keep_last"):
         if int(config.train[key]) < 1:
             raise ConfigError(f"train.{key}={config.train[key]} must be >= 1.")
@@ -189,7 +194,7 @@ class Setup:
 def setup(config: Any, devices=None) -> Setup:
     p = plan(config)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
-    model = cronus.CronusVLA(p.model_config, p.dtype, bool(config.train.remat))
+    model = cronus.CronusVLA(p.model_config, p.dtype, bool(config.train.remat), config.train.attention)
     tx, schedule = optim.make_optimizer(config.optim, p.steps, cronus.abstract_params(model))
     ema_decay = config.optim.ema_decay
     make_state = functools.partial(init_state, model, tx, int(config.seed), ema_decay is not None)
