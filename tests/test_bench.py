@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -66,3 +67,18 @@ def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
     (row,) = result["rows"]
     assert (row["framework"], row["mode"], row["variant"], row["batch"]) == ("torch", "eager", "tiny", 1)
     assert _positive(row["median_ms"]) and row["peak_memory_gib"] is None
+
+
+def test_gpu_jobs_name_existing_scripts_and_flags():
+    """bench/gpu_jobs.sh is run only on a leased GPU, so CI checks statically that every job's script and
+    flags exist (argparse would reject a stale flag only after the lease had started)."""
+    listed = subprocess.run(["bash", str(ROOT / "bench" / "gpu_jobs.sh"), "list"], capture_output=True, text=True,
+                            timeout=60, check=True).stdout.strip().splitlines()
+    assert {"eval", "sim", "train_post", "train_pre", "inf_base", "torch_inf"} <= {line.split()[0] for line in listed}
+    for line in listed:
+        script = line.split("python ", 1)[1].split()[0]
+        source = (ROOT / script).read_text()
+        for flag in re.findall(r"(--[\w-]+)", line.split("python ", 1)[1]):
+            assert f'"{flag}"' in source, f"{line}: {script} has no {flag}"
+    unknown = subprocess.run(["bash", str(ROOT / "bench" / "gpu_jobs.sh"), "nope"], capture_output=True, text=True)
+    assert unknown.returncode == 2 and "unknown job 'nope'" in unknown.stderr

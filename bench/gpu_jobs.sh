@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# The GPU measurements of BENCHMARKS.md as named jobs, each under its own time limit, so a short device
+# lease can run the most valuable ones first and keep whatever finished:
+#
+#     bash bench/gpu_jobs.sh eval sim train_post          # results in $OUT, or ./gpu_results
+#     bash bench/gpu_jobs.sh list
+#
+# Each job writes <job>.json (the bench's --out/--json file; {out} in its command) and <job>.log, and appends "<job> rc=N
+# seconds=S" to jobs.txt; a job that hits its limit ends with rc=124 and the next one starts.
+set -u
+cd "$(dirname "$0")/.."
+results="${OUT:-gpu_results}"
+mkdir -p "$results"
+export PYTHONPATH="${PYTHONPATH:+$PYTHONPATH:}$PWD" PYTHONUNBUFFERED=1
+
+# No GEMM autotuning: the qwen05b training step did not finish compiling in 235 s with it.
+no_autotune="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false"
+# Command buffers (CUDA graphs) also over while loops and conditionals, not only straight-line code.
+graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+
+declare -A limit command flags
+job() { limit[$1]=$2; flags[$1]=$3; command[$1]=$4; }
+job eval        300 "" "bench/eval.py --variant qwen05b --policies learned,expert --batches 64,256 --steps 10 --repeats 2 --json {out}"
+job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --json {out}"
+job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
+job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
+job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
+job inf_base    90  "" "bench/inference.py --variants qwen05b --batches 1 --parts --out {out}"
+job inf_graphs  90  "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --parts --out {out}"
+job inf_cudnn   90  "" "bench/inference.py --variants qwen05b --batches 1 --attention cudnn --parts --out {out}"
+job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
+job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
+job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
+job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
+
+if [ "$#" -eq 0 ] || [ "$1" = list ]; then
+  for name in "${!limit[@]}"; do echo "$name ${limit[$name]}s: python ${command[$name]}"; done | sort
+  exit 0
+fi
+for name in "$@"; do
+  if [ -z "${limit[$name]+set}" ]; then
+    echo "gpu_jobs.sh: unknown job '$name'; 'bash bench/gpu_jobs.sh list' names them." >&2
+    exit 2
+  fi
+done
+for name in "$@"; do
+  start=$(date +%s)
+  XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
+    > "$results/$name.log" 2>&1
+  echo "$name rc=$? seconds=$(( $(date +%s) - start ))" | tee -a "$results/jobs.txt"
+done
