@@ -5,8 +5,9 @@
 #     bash bench/gpu_jobs.sh eval sim train_post          # results in $OUT, or ./gpu_results
 #     bash bench/gpu_jobs.sh list
 #
-# Each job writes <job>.json (the bench's --out/--json file; {out} in its command) and <job>.log, and appends "<job> rc=N
-# seconds=S" to jobs.txt; a job that hits its limit ends with rc=124 and the next one starts.
+# Each job writes <job>.json (the bench's --out/--json file: {out} in its command) and <job>.log, and
+# appends "<job> rc=N seconds=S" to jobs.txt; a job that hits its limit ends with rc=124 and the next
+# one starts.
 set -u
 cd "$(dirname "$0")/.."
 results="${OUT:-gpu_results}"

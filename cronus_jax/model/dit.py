@@ -51,7 +51,9 @@ class DiTBlock(nn.Module):
         def norm(name: str) -> nn.LayerNorm:
             return nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name=name)
 
-        attn = lambda name: MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, name=name)  # noqa: E731
+        def attn(name: str) -> MultiHeadAttention:
+            return MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, name=name)
+
         x = x + attn("attn")(norm("norm1")(x))
         x = x + attn("cross_attn")(norm("norm2")(x), context)
         hidden = int(c.width * c.mlp_ratio)

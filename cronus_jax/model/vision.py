@@ -27,7 +27,8 @@ class ViTBlock(nn.Module):
             return LayerScale(c.layer_scale, name=name)(y) if c.layer_scale is not None else y
 
         h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm1")(x)
-        x = x + residual(MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")(h), "ls1")
+        attn = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")
+        x = x + residual(attn(h), "ls1")
         h = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm2")(x)
         return x + residual(Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h), "ls2")
 
