@@ -31,6 +31,7 @@ from cronus_jax import actions as act  # noqa: E402
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
@@ -199,7 +200,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
-    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"))
+    parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()

@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.sharding import put_batch  # noqa: E402
@@ -66,7 +67,7 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--remat", action="store_true")
-    parser.add_argument("--attention", default="xla", choices=("xla", "cudnn"))
+    parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--peak-tflops", type=float, default=None)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
