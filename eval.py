@@ -116,7 +116,7 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
     from cronus_jax.sim.env import ManipulationEnv
 
     if not FLAGS.checkpoint:
-        env = ManipulationEnv(env_task, render_images=False)
+        env = ManipulationEnv(env_task, render_images=bool(FLAGS.videos))  # rendered only to be filmed
         policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
         return env, policy, FLAGS.policy
     from cronus_jax.evaluation import policy_loop
@@ -129,29 +129,22 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
     return env, policy_loop.learned_policy(loaded, env, settings, FLAGS.camera), FLAGS.checkpoint
 
 
-def write_videos(env: Any, policy: Any, runs: list[dict], extra: dict | None, out: str) -> list[str]:
-    """Film chosen runs: the frames the policy received (disturbed ones included), or the camera for
+def video_key(env: Any, policy: Any) -> str:
+    """What a video shows: the frames the policy received (disturbed ones included), or the camera for
     baselines, which see no images."""
-    from cronus_jax.evaluation.report import write_video
-    from cronus_jax.sim import rollout
-    from cronus_jax.sim.env import ManipulationEnv
+    return "delivered" if policy.record is not None else env.task.cameras[0]
 
-    chosen = pick_video_runs(runs, FLAGS.videos)
-    if policy.record is None:
-        env = ManipulationEnv(env.task, render_images=True)
-        key = env.task.cameras[0]
-    else:
-        key = "delivered"
-    sub = None if extra is None else {k: _take(v, chosen) for k, v in extra.items()}
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size(),
-                               trial_ids=np.asarray([runs[i]["env_trial"] for i in chosen]), record=(key,), extra=sub,
-                               max_steps=FLAGS.max_steps or None)
+
+def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out: str) -> list[str]:
+    """One video per filmed run, from the frames its rollout recorded (filmed[i] -> frames[i])."""
+    from cronus_jax.evaluation.report import write_video
+
     paths = []
-    for row, i in enumerate(chosen):
+    for row, i in enumerate(filmed):
         r = runs[i]
         name = f"{r['task']}_{r['setting'].name}_{r['episode']}".replace("@", "_").replace(":", "-")
-        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), result[key].shape[1])
-        paths.append(str(write_video(result[key][row, :steps], f"{out}/videos/{name}.{FLAGS.video_format}",
+        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), frames.shape[1])
+        paths.append(str(write_video(frames[row, :steps], f"{out}/videos/{name}.{FLAGS.video_format}",
                                      fps=env.task.robot.control_hz)))
     return paths
 
@@ -172,12 +165,6 @@ def pick_video_runs(runs: list[dict], count: int) -> list[int]:
 
     order = firsts(lambda r: r["setting"].disturbance) + firsts(lambda r: r["setting"]) + list(range(len(runs)))
     return list(dict.fromkeys(order))[:count]
-
-
-def _take(tree: Any, rows: list[int]) -> Any:
-    import jax
-
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[np.asarray(rows)], tree)
 
 
 def main(argv: list[str]) -> None:
@@ -208,10 +195,13 @@ def main(argv: list[str]) -> None:
 
         bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
                    file=sys.stderr)
+    filmed = pick_video_runs(runs, FLAGS.videos) if FLAGS.videos else []
+    key = video_key(env, policy)
     start = time.time()
     result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size(),
                                trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
-                               progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None)
+                               progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None,
+                               record=(key,) if filmed else (), record_runs=np.asarray(filmed) if filmed else None)
     if bar:
         bar.close()
     elapsed = time.time() - start
@@ -228,8 +218,8 @@ def main(argv: list[str]) -> None:
         title = f"{model_name} on {'SimplerEnv-OR (' + FLAGS.suite + ')' if FLAGS.benchmark else FLAGS.suite}"
         paths = write_report(records, FLAGS.out, title=title, model_name=model_name)
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
-        if FLAGS.videos:
-            print(f"wrote {', '.join(write_videos(env, policy, runs, extra, FLAGS.out))}")
+        if filmed:
+            print(f"wrote {', '.join(write_videos(env, runs, filmed, result[key], FLAGS.out))}")
     print(line)
 
 

@@ -184,14 +184,34 @@ def test_bridge_same_key_gives_bit_identical_states_and_brax_wrappers_work(bridg
     assert a[0].obs["proprio"].shape == (2, 8)
 
 
+def _expert_or_random(env):
+    """The expert on trials whose ``random`` flag is off, the random policy on the others: both baselines
+    in one compiled rollout."""
+    expert, rand = rollout.expert_policy(env), rollout.random_policy()
+
+    def step(params, es, state, key):
+        by_expert, es = expert.step(params, es, state, key)
+        by_chance, _ = rand.step(params, None, state, key)
+        return jnp.where(state.pipeline_state.trial["random"][:, None], by_chance, by_expert), es
+
+    return rollout.BatchPolicy(init=expert.init, step=step)
+
+
 def test_bridge_expert_succeeds_and_random_does_not(bridge_env):
-    ids = np.asarray([0, 30, 53, 77])  # one trial per task, both orientations
-    expert = rollout.run_suite(bridge_env, rollout.expert_policy(bridge_env), trial_ids=ids)
-    assert expert["success"].all() and expert["grasp"].all(), expert
-    random = rollout.run_suite(bridge_env, rollout.random_policy(), trial_ids=ids)
-    assert not random["success"].any()
-    summary = rollout.summarize(bridge_env, expert)
+    ids = np.asarray([0, 30, 53, 77, 0, 53])  # the expert on one trial per task (both orientations), then random
+    chance = np.asarray([False] * 4 + [True] * 2)
+    # Two batches of 3 (the first stops at its 60 steps); the filmed runs sit in different batches.
+    result = rollout.run_suite(bridge_env, _expert_or_random(bridge_env), trial_ids=ids, batch_size=3,
+                               extra={"random": chance}, record=("placed",), record_runs=np.asarray([4, 1]))
+    assert result["success"][:4].all() and result["grasp"][:4].all(), result
+    assert not result["success"][4:].any()
+    # The recorded rows are runs 4 (random: never placed) and 1 (expert: placed), in that order.
+    assert result["placed"].shape == (2, 120) and not result["placed"][0].any() and result["placed"][1].any()
+    summary = rollout.summarize(bridge_env, {k: v[:4] for k, v in result.items() if k != "placed"})
     assert set(summary) == set(bridge.TASKS) and all(v["trials"] == 1 for v in summary.values())
+    with pytest.raises(ValueError, match=r"record_runs=\[6\]; expected indices of runs in \[0, 6\)"):
+        rollout.run_suite(bridge_env, rollout.random_policy(), trial_ids=ids, record=("placed",),
+                          record_runs=np.asarray([6]))
 
 
 def test_bridge_camera_sees_source_and_target():

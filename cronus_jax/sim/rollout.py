@@ -76,14 +76,16 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 
     ``result`` holds per-trial ``success`` and ``grasp`` (bool (B,)) and, per step, the arrays named in
     ``record``: any of ``actions``, ``proprio``, ``placed``, ``grasped``, the camera names, and the names
-    the policy's own ``record`` gives (a learned policy's ``delivered`` frames), as (B, steps, ...).
+    the policy's own ``record`` gives (a learned policy's ``delivered`` frames), as (R, steps, ...) for the
+    batch rows ``rows`` (R,) int (default: all B, in order). Recording a few rows of a large batch films
+    them in the same rollout, without keeping every trial's frames.
 
     The loop is a ``lax.while_loop`` that stops once every trial of the batch has reached its own episode
     length (at most ``steps``), so one compiled program serves 60- and 120-step trials without simulating
     the short ones to 120; recorded steps past a batch's end stay zero.
     """
 
-    def run(trials: dict, seed: jax.Array, params: Any) -> dict:
+    def run(trials: dict, seed: jax.Array, rows: jax.Array, params: Any) -> dict:
         keys = trial_keys(seed, trials["trial_id"])
         state = jax.vmap(env.reset)(keys, trials)
         b = trials["trial_id"].shape[0]
@@ -94,7 +96,7 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
             actions, ps = policy.step(params, ps, state, key)
             out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
                    **(policy.record(ps) if policy.record else {})}
-            return jax.vmap(env.step)(state, actions), ps, {k: out[k] for k in record}
+            return jax.vmap(env.step)(state, actions), ps, {k: out[k][rows] for k in record}
 
         ps = policy.init(b)
         shapes = jax.eval_shape(lambda: step(state, ps, jnp.int32(0))[2])
@@ -110,22 +112,34 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
         return {"success": state.info["success"], "grasp": state.info["grasp"], **per_step}
 
     compiled = jax.jit(run)
-    return lambda trials, seed: compiled(trials, seed, policy.params)
+
+    def call(trials: dict, seed: jax.Array, rows: np.ndarray | None = None) -> dict:
+        rows = np.arange(np.shape(trials["trial_id"])[0]) if rows is None else rows
+        return compiled(trials, seed, jnp.asarray(rows, jnp.int32), policy.params)
+
+    return call
 
 
 def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_size: int | None = None,
               trial_ids: np.ndarray | None = None, record: tuple[str, ...] = (), progress: Callable | None = None,
-              extra: dict | None = None, max_steps: int | None = None) -> dict[str, np.ndarray]:
+              extra: dict | None = None, max_steps: int | None = None,
+              record_runs: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Runs the suite's trials (all, or `trial_ids`, repeats allowed) in batches; returns per-trial numpy
     arrays. `extra` adds per-run entries to each trial (a pytree of arrays with a leading axis aligned with
     `trial_ids`, such as each run's ``"disturbance"``), which the policy reads from the env state.
-    `max_steps` cuts every episode short (smoke runs); success counts only what happened before."""
+    `max_steps` cuts every episode short (smoke runs); success counts only what happened before.
+    The per-step arrays of `record` cover every run, or only the runs `record_runs` (indices into the
+    runs, in that order): a sweep films a few of its trials in the same rollout."""
     ids = np.arange(env.num_trials) if trial_ids is None else np.asarray(trial_ids)
     steps = int(np.max(np.asarray(env.task.trials["episode_steps"])[ids]))
     steps = min(steps, max_steps) if max_steps else steps
     batch_size = batch_size or len(ids)
+    filmed = np.arange(len(ids)) if record_runs is None else np.asarray(record_runs, int).reshape(-1)
+    if record_runs is not None and (len(filmed) == 0 or filmed.min() < 0 or filmed.max() >= len(ids)):
+        raise ValueError(f"record_runs={filmed.tolist()}; expected indices of runs in [0, {len(ids)}).")
+    slots = min(len(filmed), batch_size) if record else 0  # recorded rows per batch: one shape for all
     rollout = make_rollout(env, policy, steps, record)
-    chunks = []
+    chunks, recorded = [], {}
     for start in range(0, len(ids), batch_size):
         part = ids[start:start + batch_size]
         pad = batch_size - len(part)  # keep one compiled shape: pad the last batch with repeats
@@ -134,11 +148,17 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
         if extra:
             rows = np.concatenate([np.arange(start, start + len(part)), np.full(pad, start + len(part) - 1)])
             trials.update(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rows]), extra))
-        out = jax.device_get(rollout(trials, jnp.int32(seed)))
-        chunks.append({k: v[:len(part)] for k, v in out.items()})
+        here = [int(i) for i in filmed if start <= i < start + len(part)][:slots] if record else []
+        film_rows = np.asarray([i - start for i in here] + [0] * (slots - len(here)))
+        out = jax.device_get(rollout(trials, jnp.int32(seed), film_rows))
+        chunks.append({k: out[k][:len(part)] for k in ("success", "grasp")})
+        for slot, run in enumerate(here):
+            recorded[run] = {k: out[k][slot] for k in record}
         if progress is not None:
             progress(len(part))
     result = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    for k in record:
+        result[k] = np.stack([recorded[int(i)][k] for i in filmed])
     result["trial_id"] = ids
     result["task"] = np.asarray(env.task.trials["task"])[ids]
     return result
