@@ -151,6 +151,8 @@ def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarr
 
 def batch_size() -> int:
     """--batch_size, or the backend's default when it is 0."""
+    from cronus_jax.sim import rollout
+
     return FLAGS.batch_size or rollout.default_batch_size(256)
 
 

@@ -106,6 +106,14 @@ def test_eval_reports_bad_flags_in_one_line(args, message):
     assert message in out.stderr and "Traceback" not in out.stderr
 
 
+def test_eval_default_batch_size_is_one_trial_on_cpu():
+    code = "import sys, eval; eval.FLAGS(['eval.py']); print(eval.batch_size())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "1"
+
+
 def test_forward_tool_runs_the_whole_model_end_to_end():
     """The tiny model once on generated frames: both losses, a gradient and three policy steps."""
     out = _run("-m", "cronus_jax.tools.forward", "--config", "configs/post_train.py:tiny")
