@@ -107,9 +107,7 @@ def test_eval_reports_bad_flags_in_one_line(args, message):
 
 
 def test_eval_default_batch_size_is_one_trial_on_cpu():
-    code = "import sys, eval; eval.FLAGS(['eval.py']); print(eval.batch_size())"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300,
-                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    out = _run("-c", "import eval; eval.FLAGS(['eval.py']); print(eval.batch_size())", timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "1"
 

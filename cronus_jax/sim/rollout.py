@@ -148,7 +148,7 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
         if extra:
             rows = np.concatenate([np.arange(start, start + len(part)), np.full(pad, start + len(part) - 1)])
             trials.update(jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rows]), extra))
-        here = [int(i) for i in filmed if start <= i < start + len(part)][:slots] if record else []
+        here = [int(i) for i in filmed if start <= i < start + len(part)][:slots]
         film_rows = np.asarray([i - start for i in here] + [0] * (slots - len(here)))
         out = jax.device_get(rollout(trials, jnp.int32(seed), film_rows))
         chunks.append({k: out[k][:len(part)] for k in ("success", "grasp")})
