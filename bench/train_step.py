@@ -3,6 +3,7 @@ device arrays, at several per-device batch sizes.
 
     python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
     python bench/train_step.py --variant tiny --batches 2 --iters 2        # CPU smoke run
+    python bench/train_step.py --variant tiny --depth 12 --scan-layers     # compile time against depth
 
 Reports the step's compilation time, the median step time, samples/s, the step's matmul FLOPs counted from
 the weights (XLA's count beside it), MFU against the measured bf16 matmul rate (and against the card's
@@ -67,6 +68,9 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--remat", action="store_true")
+    parser.add_argument("--scan-layers", action="store_true", help="each layer stack as one lax.scan")
+    parser.add_argument("--depth", type=int, default=None,
+                        help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--peak-tflops", type=float, default=None)
     parser.add_argument("--out", default=None)
@@ -80,7 +84,11 @@ def main() -> None:
             config.model.num_past_frames = 0
         config.data.batch_size = batch * jax.device_count()
         config.train.remat = args.remat
+        config.train.scan_layers = args.scan_layers
         config.train.attention = args.attention
+        if args.depth is not None:
+            for stack in ("siglip", "dino", "llm", "decoder"):
+                config.model[stack].depth = args.depth
         try:
             s = setup(config)
             # Random weights, not the model's initialisers: XLA takes minutes to compile those at this size.
@@ -104,6 +112,7 @@ def main() -> None:
             break
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
+               "remat": args.remat, "scan_layers": args.scan_layers, "depth": args.depth,
                "compile_s": compile_s, "median_s": median,
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],

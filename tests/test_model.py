@@ -96,14 +96,21 @@ def test_right_padding_does_not_change_the_learnable_feature(model, params, prom
 # Stage 2: multi-frame regularisation
 
 
-@pytest.fixture(scope="module")
-def loss_and_grads(model, params, prompt):
+def _post_train_loss(model, prompt):
     ids, mask = prompt
     actions = jax.random.uniform(jax.random.key(7), (B, 16, 7), minval=-1, maxval=1)
 
     def loss(p, imgs):
         batch = cronus.PostTrainBatch(imgs, ids, mask, actions)
         return cronus.post_train_loss(model, p, batch, jax.random.key(8))[0]
+
+    return loss, actions
+
+
+@pytest.fixture(scope="module")
+def loss_and_grads(model, params, prompt):
+    ids, mask = prompt
+    loss, actions = _post_train_loss(model, prompt)
 
     def reference(p, imgs, past_features):
         """The same loss with past features computed elsewhere and passed in as constants."""
@@ -138,6 +145,32 @@ def test_past_frames_get_no_gradient_and_backbone_gradient_equals_constant_histo
                                    err_msg=jax.tree_util.keystr(path))
     backbone_norm = sum(float(jnp.sum(g**2)) for g in jax.tree_util.tree_leaves(g_params["params"]["backbone"]))
     assert backbone_norm > 0.0
+
+
+def test_scanned_layers_give_the_unrolled_loss_and_gradients(model, params, prompt, images, loss_and_grads):
+    """scan_layers runs every layer stack (both ViTs, split at the feature block, the LLM and the DiT) as
+    one lax.scan over stacked parameters, here under remat too: same parameter tree, loss and gradients."""
+    scanned = cronus.CronusVLA(model.config, remat=True, scan_layers=True)
+    assert (jax.tree_util.tree_structure(cronus.abstract_params(scanned))
+            == jax.tree_util.tree_structure(params))
+    ids, mask = prompt
+
+    def scans(m):
+        jaxpr = jax.make_jaxpr(lambda p: m.apply(p, images[:, -1], ids, mask, method=cronus.CronusVLA.features))(params)
+        return str(jaxpr).count(" scan[")
+
+    assert (scans(model), scans(scanned)) == (0, 5)  # each ViT in two parts (split at the feature block), the LLM
+    loss, (g_params, g_images) = loss_and_grads[0](params, images)
+    scanned_loss, (scanned_params, scanned_images) = jax.jit(
+        jax.value_and_grad(_post_train_loss(scanned, prompt)[0], argnums=(0, 1)))(params, images)
+    np.testing.assert_allclose(float(scanned_loss), float(loss), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(scanned_images), np.asarray(g_images), rtol=1e-4,
+                               atol=1e-4 * float(jnp.abs(g_images).max()))
+    ref_flat = dict(jax.tree_util.tree_leaves_with_path(g_params))
+    for path, g in jax.tree_util.tree_leaves_with_path(scanned_params):
+        ref = np.asarray(ref_flat[path])
+        np.testing.assert_allclose(np.asarray(g), ref, rtol=1e-4, atol=1e-4 * np.abs(ref).max() + 1e-12,
+                                   err_msg=jax.tree_util.keystr(path))
 
 
 def test_decoder_output_depends_on_past_frames(model, params, prompt, images):

@@ -26,20 +26,23 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 
 
 class CronusVLA(nn.Module):
-    """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16)."""
+    """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16).
+    `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters, which keeps compile
+    time flat in depth (training); the parameters and the results are the same either way."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
+    scan_layers: bool = False
 
     def setup(self):
         c = self.config
         if self.attention_impl not in ATTENTION_IMPLEMENTATIONS:
             raise ValueError(f"attention_impl {self.attention_impl!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
-        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, name="backbone")
+        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
-        self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, name="dit")
+        self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="dit")
         self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
 
     def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import DecoderConfig
-from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init
+from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init, run_layers
 
 xavier = nn.initializers.xavier_uniform()
 
@@ -61,10 +61,13 @@ class DiTBlock(nn.Module):
 
 
 class DiT(nn.Module):
+    """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result."""
+
     config: DecoderConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
+    scan_layers: bool = False
 
     @nn.compact
     def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array) -> jax.Array:
@@ -77,9 +80,8 @@ class DiT(nn.Module):
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
         block = nn.remat(DiTBlock) if self.remat else DiTBlock
-        context = context.astype(self.dtype)
-        for i in range(c.depth):
-            x = block(c, self.dtype, self.attention_impl, name=f"blocks_{i}")(x, context)
+        blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
+        x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
         x = nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name="final_norm")(x)
         out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
         return out[:, 1:].astype(jnp.float32)

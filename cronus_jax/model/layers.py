@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -24,6 +24,28 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
     XLA's, so the fused kernel is only used when asked for.
     """
     return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, implementation=implementation)
+
+
+def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool) -> jax.Array:
+    """x through `layers` (submodules of one type and configuration) in order, each called once; or, with
+    `scan`, as one `lax.scan` over their stacked parameters.
+
+    Scanning keeps one layer in the compiled program instead of one per layer, so compile time stays flat
+    in depth. The parameter tree keeps its per-layer layout (importers and checkpoints are unchanged): the
+    stacking happens inside the jitted function. The parameters must exist, so not while initialising.
+    `args` are the same for every layer.
+    """
+    if not scan or not layers:
+        for layer in layers:
+            x = layer(x, *args)
+        return x
+    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *[layer.variables["params"] for layer in layers])
+    template = layers[0].clone(parent=None)  # unbound: applied to each layer's slice of `stacked`
+
+    def body(h: jax.Array, params: Any) -> tuple[jax.Array, None]:
+        return template.apply({"params": params}, h, *args), None
+
+    return jax.lax.scan(body, x, stacked)[0]
 
 
 class Mlp(nn.Module):

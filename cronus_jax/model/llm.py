@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import LLMConfig
-from cronus_jax.model.layers import Dtype, attention, dense_init
+from cronus_jax.model.layers import Dtype, attention, dense_init, run_layers
 
 
 class RMSNorm(nn.Module):
@@ -71,10 +71,13 @@ class DecoderLayer(nn.Module):
 
 
 class CausalLM(nn.Module):
+    """`scan_layers`: apply the layers as a `lax.scan` (see `layers.run_layers`); same parameters, same result."""
+
     config: LLMConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
+    scan_layers: bool = False
 
     def setup(self):
         c = self.config
@@ -98,8 +101,7 @@ class CausalLM(nn.Module):
         positions = jnp.maximum(jnp.cumsum(mask, axis=-1) - 1, 0)
         cos, sin = rotary_tables(positions, self.config.head_dim, self.config.rope_theta)
         x = embeds.astype(self.dtype)
-        for layer in self.layers:
-            x = layer(x, cos, sin, mask)
+        x = run_layers(self.layers, x, cos, sin, mask, scan=self.scan_layers and not self.is_initializing())
         return self.norm(x)
 
     def logits(self, hidden: jax.Array) -> jax.Array:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import ViTConfig
-from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init
+from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init, run_layers
 
 
 class ViTBlock(nn.Module):
@@ -56,12 +56,16 @@ class AttentionPool(nn.Module):
 
 
 class ViT(nn.Module):
-    """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`."""
+    """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`.
+
+    `scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
+    """
 
     config: ViTConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
+    scan_layers: bool = False
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
@@ -87,12 +91,12 @@ class ViT(nn.Module):
             x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
 
         block = nn.remat(ViTBlock) if self.remat else ViTBlock
-        feature_index = c.feature_block % c.depth
-        feature = None
-        for i in range(c.depth):
-            x = block(c, self.dtype, self.attention_impl, name=f"blocks_{i}")(x)
-            if i == feature_index:
-                feature = x[:, c.num_prefix_tokens:]
+        blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
+        scan = self.scan_layers and not self.is_initializing()
+        split = c.feature_block % c.depth + 1
+        x = run_layers(blocks[:split], x, scan=scan)
+        feature = x[:, c.num_prefix_tokens:]
+        x = run_layers(blocks[split:], x, scan=scan)
         x = nn.LayerNorm(c.norm_eps, dtype=self.dtype, name="norm")(x)
         if c.attention_pool:
             AttentionPool(c, self.dtype, self.attention_impl, name="attn_pool")(x)
@@ -107,9 +111,10 @@ class FusedFeaturizer(nn.Module):
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
+    scan_layers: bool = False
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
-        dino = ViT(self.dino, self.dtype, self.remat, self.attention_impl, name="dino")(pixels)
-        siglip = ViT(self.siglip, self.dtype, self.remat, self.attention_impl, name="siglip")(pixels)
+        dino = ViT(self.dino, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="dino")(pixels)
+        siglip = ViT(self.siglip, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="siglip")(pixels)
         return jnp.concatenate([dino, siglip], axis=-1)

@@ -194,7 +194,8 @@ class Setup:
 def setup(config: Any, devices=None) -> Setup:
     p = plan(config)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
-    model = cronus.CronusVLA(p.model_config, p.dtype, bool(config.train.remat), config.train.attention)
+    model = cronus.CronusVLA(p.model_config, p.dtype, remat=bool(config.train.remat),
+                             attention_impl=config.train.attention, scan_layers=bool(config.train.scan_layers))
     tx, schedule = optim.make_optimizer(config.optim, p.steps, cronus.abstract_params(model))
     ema_decay = config.optim.ema_decay
     make_state = functools.partial(init_state, model, tx, int(config.seed), ema_decay is not None)
