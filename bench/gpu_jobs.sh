@@ -25,7 +25,7 @@ job eval        300 "" "bench/eval.py --variant qwen05b --policies learned,exper
 job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --json {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
-# Layer stacks as lax.scan: one compiled layer per stack instead of ~90, so GEMM autotuning stays affordable.
+# Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --out {out}"
 job train_pre_scan 300 "" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --scan-layers --out {out}"
 job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"

@@ -92,7 +92,7 @@ def main() -> None:
         try:
             s = setup(config)
             # Random weights, not the model's initialisers: XLA takes minutes to compile those at this size.
-            state = jax.jit(s.make_state, out_shardings=s.state_shardings)(random_params(s.model))
+            state = cronus.run_once(s.make_state, random_params(s.model), out_shardings=s.state_shardings)
             data = put_batch(s.mesh, jax.device_get(synthetic_batch(args.stage, s.plan.model_config, config.data.batch_size)))
             start = time.perf_counter()
             compiled = s.step_fn.lower(state, data).compile()

@@ -18,7 +18,7 @@ def model(tiny_config):
 
 @pytest.fixture(scope="module")
 def params(model):
-    params = jax.jit(lambda r: cronus.init_params(model, r))(jax.random.key(0))
+    params = cronus.run_once(lambda r: cronus.init_params(model, r), jax.random.key(0))
     # The final DiT layer is zero-initialised (an untrained decoder predicts zero noise); give it
     # weights so that tests can see the decoder respond to its inputs.
     final = params["params"]["dit"]["final"]
@@ -219,7 +219,7 @@ def test_policy_step_fills_the_fifo_and_returns_a_chunk(model, params, prompt, i
 
 
 def test_untrained_decoder_predicts_zero_noise(model):
-    fresh = jax.jit(lambda r: cronus.init_params(model, r))(jax.random.key(0))
+    fresh = cronus.run_once(lambda r: cronus.init_params(model, r), jax.random.key(0))
     c = model.config
     chunk = jnp.ones((1, c.num_frames, c.llm.width))
     eps = model.apply(fresh, jnp.ones((1, 16, 7)), jnp.array([5]), chunk, jnp.array([False]),

@@ -97,7 +97,7 @@ def test_remat_changes_nothing_but_memory(tiny_config):
 
     plain = cronus.CronusVLA(tiny_config)
     remat = cronus.CronusVLA(tiny_config, remat=True)
-    params = jax.jit(lambda r: cronus.init_params(plain, r))(jax.random.key(0))
+    params = cronus.run_once(lambda r: cronus.init_params(plain, r), jax.random.key(0))
     chunk = jax.random.normal(jax.random.key(1), (2, tiny_config.num_frames, tiny_config.llm.width))
     actions = jax.random.uniform(jax.random.key(2), (2, 16, 7))
 

@@ -106,16 +106,20 @@ def test_ik_solution_reaches_random_reachable_poses(name):
     home = np.asarray(robot.home)
     goals = home + rng.uniform(-0.15, 0.15, (8, len(home)))
 
-    @jax.jit
-    def solve(q_goal):
-        pos, rot, _ = control.arm_kinematics(c, mx, dx, q_goal)
-        q = control.solve_ik(c, mx, dx, jnp.asarray(home, jnp.float32), pos, rot)
-        for _ in range(2):  # a few control periods of warm-started iterations, as in a rollout
-            q = control.solve_ik(c, mx, dx, q, pos, rot)
-        p, r, _ = control.arm_kinematics(c, mx, dx, q)
-        return jnp.linalg.norm(p - pos), jnp.linalg.norm(control.rotation_error(r, rot))
+    # One compiled kinematics program for the goals and the solutions, one for the solver.
+    pose = jax.jit(jax.vmap(lambda q: control.arm_kinematics(c, mx, dx, q)[:2]))
 
-    pos_err, rot_err = jax.vmap(solve)(jnp.asarray(goals, jnp.float32))
+    @jax.jit
+    @jax.vmap
+    def solve(pos, rot):
+        """A few control periods of warm-started iterations from home, as in a rollout."""
+        ik = lambda _, q: control.solve_ik(c, mx, dx, q, pos, rot)  # noqa: E731
+        return jax.lax.fori_loop(0, 3, ik, jnp.asarray(home, jnp.float32))
+
+    pos, rot = pose(jnp.asarray(goals, jnp.float32))
+    reached_pos, reached_rot = pose(solve(pos, rot))
+    pos_err = jnp.linalg.norm(reached_pos - pos, axis=-1)
+    rot_err = jnp.linalg.norm(jax.vmap(control.rotation_error)(reached_rot, rot), axis=-1)
     assert float(pos_err.max()) < 0.005 and float(rot_err.max()) < 0.02, (pos_err, rot_err)
 
 

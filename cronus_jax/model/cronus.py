@@ -27,8 +27,8 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 
 class CronusVLA(nn.Module):
     """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16).
-    `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters, which keeps compile
-    time flat in depth (training); the parameters and the results are the same either way."""
+    `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
+    one layer per stack in the compiled program; the parameters and the results are the same either way."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
@@ -82,6 +82,16 @@ def _dummy_inputs(config: CronusConfig) -> tuple[jax.Array, jax.Array, jax.Array
 
 def init_params(model: CronusVLA, rng: jax.Array) -> Params:
     return model.init(rng, *_dummy_inputs(model.config))
+
+
+def run_once(fn: Any, *args: Any, **jit_kwargs: Any) -> Any:
+    """`jax.jit(fn, **jit_kwargs)(*args)` for a program called once, such as an initialiser.
+
+    On CPU it compiles with LLVM's optimisations off: that cut the tiny model's initialiser from 17 s to
+    10 s of compile, for 0.1 s instead of 0.03 s of run. Other backends (not measured) keep their defaults.
+    """
+    options = {"xla_backend_optimization_level": 0} if jax.default_backend() == "cpu" else None
+    return jax.jit(fn, **jit_kwargs).lower(*args).compile(compiler_options=options)(*args)
 
 
 def abstract_params(model: CronusVLA) -> Params:

@@ -30,10 +30,11 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
     """x through `layers` (submodules of one type and configuration) in order, each called once; or, with
     `scan`, as one `lax.scan` over their stacked parameters.
 
-    Scanning keeps one layer in the compiled program instead of one per layer, so compile time stays flat
-    in depth. The parameter tree keeps its per-layer layout (importers and checkpoints are unchanged): the
-    stacking happens inside the jitted function. The parameters must exist, so not while initialising.
-    `args` are the same for every layer.
+    Scanning puts one copy of the layer in the compiled program instead of one per layer. The parameter
+    tree keeps its per-layer layout (importers and checkpoints are unchanged): the stacking, and the
+    unstacking of gradients, happen inside the jitted function. On CPU that makes a forward's compile time
+    flat in depth but not a training step's (BENCHMARKS.md). The parameters must exist, so not while
+    initialising. `args` are the same for every layer.
     """
     if not scan or not layers:
         for layer in layers:

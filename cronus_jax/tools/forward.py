@@ -56,7 +56,7 @@ def main(argv):
     frames = jnp.asarray(synthetic_frames(m, s))[None]  # (1, M, S, S, 3)
 
     t0 = time.perf_counter()
-    params = jax.jit(lambda r: cronus.init_params(model, r))(jax.random.key(config.seed))
+    params = cronus.run_once(lambda r: cronus.init_params(model, r), jax.random.key(config.seed))
     report = {"config": config.variant, "init_s": round(time.perf_counter() - t0, 2)}
 
     action_tok = cronus.action_tokenizer(model_config)

@@ -62,7 +62,7 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.train.steps = steps
     c.train.precision = "bfloat16"
     c.train.remat = False
-    # Each layer stack as one lax.scan: the same parameters and results, compile time flat in depth.
+    # Each layer stack as one lax.scan: the same parameters and results, one layer per stack in the program.
     c.train.scan_layers = False
     c.train.attention = "xla"  # or "cudnn": cuDNN's fused attention on NVIDIA GPUs (bf16)
     c.train.log_every = 10

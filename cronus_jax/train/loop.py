@@ -212,10 +212,10 @@ def initial_state(s: Setup, config: Any) -> TrainState:
     """Fresh, or with some parts taken from an earlier run / converted weights (`init.checkpoint`)."""
     params = None
     if config.init.checkpoint:
-        fresh = jax.jit(lambda r: cronus.init_params(s.model, r))(jax.random.PRNGKey(int(config.seed) + 1))
+        fresh = cronus.run_once(lambda r: cronus.init_params(s.model, r), jax.random.PRNGKey(int(config.seed) + 1))
         loaded = load_init_params(config.init.checkpoint)
         params = take_parts(fresh, loaded, tuple(config.init.parts), config.init.checkpoint)
-    return jax.jit(s.make_state, out_shardings=s.state_shardings)(params)
+    return cronus.run_once(s.make_state, params, out_shardings=s.state_shardings)
 
 
 def train(config: Any, workdir: str | Path, source: BatchSource | None = None, progress: bool = True) -> dict:
