@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +23,16 @@ from cronus_jax.model.config import CronusConfig
 from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
+
+
+def resize_frames(images: jax.Array, size: int) -> jax.Array:
+    """(B, H, W, 3) uint8 -> (B, size, size, 3) uint8 by the training pipeline's resize (lanczos3 with
+    antialiasing, rounded; `data.pipeline.resize` in TensorFlow), so a policy sees camera frames resampled
+    as its training frames were. Identity when already at size (eval renders at the model's resolution)."""
+    if images.shape[1:3] == (size, size):
+        return images
+    out = jax.image.resize(images.astype(jnp.float32), (images.shape[0], size, size, 3), "lanczos3", antialias=True)
+    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
 
 
 def action_bounds(statistics: dict | None, action_dim: int) -> tuple[jax.Array, jax.Array, jax.Array] | None:
@@ -109,10 +118,7 @@ class Policy:
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
             raise ValueError(f"image has shape {images.shape} and dtype {images.dtype}; expected uint8 RGB "
                              "(H, W, 3) or (B, H, W, 3).")
-        s = self.config.image_size
-        if images.shape[1:3] != (s, s):
-            images = np.stack([cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA) for im in images])
-        return images
+        return np.asarray(resize_frames(images, self.config.image_size))
 
     def step(self, image: np.ndarray, instruction: str | Sequence[str]) -> np.ndarray:
         """-> the action to execute now, (A,) for one image or (B, A) for a batch."""

@@ -45,6 +45,27 @@ def _frames(n, seed=0):
     return [rng.integers(0, 255, (300, 400, 3), dtype=np.uint8) for _ in range(n)]
 
 
+def test_camera_frames_are_resized_as_the_training_pipeline_resizes(bundle):
+    """Serving resamples a camera frame as training resampled the dataset's frames (TensorFlow's lanczos3
+    with antialiasing, the reference), within one grey level; OpenCV's INTER_AREA, used before, is not."""
+    import cv2
+
+    from cronus_jax.data.pipeline import resize
+
+    policy = Policy.load(bundle)
+    size = policy.config.image_size
+    rng = np.random.default_rng(3)
+    for shape in [(300, 400), (size + 5, size - 3), (size, size)]:
+        frames = rng.integers(0, 256, (2, *shape, 3), dtype=np.uint8)
+        ours = policy.prepare(frames)
+        want = np.round(resize(frames, size).numpy() * 255)
+        assert ours.shape == (2, size, size, 3) and ours.dtype == np.uint8
+        assert np.abs(ours - want).max() <= 1 and np.mean(ours != want) < 1e-3, shape
+    wide = rng.integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    area = cv2.resize(wide, (size, size), interpolation=cv2.INTER_AREA).astype(int)
+    assert np.abs(area - policy.prepare(wide)[0]).mean() > 2  # the two resamplings differ on a noisy frame
+
+
 def test_policy_steps_and_resets_on_a_new_instruction(bundle):
     policy = Policy.load(bundle)
     frames = _frames(3)

@@ -21,7 +21,7 @@ from cronus_jax import actions as act
 from cronus_jax import robustness
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import Policy, control_step
+from cronus_jax.policy import Policy, control_step, resize_frames
 from cronus_jax.sim.rollout import BatchPolicy
 
 EXECUTIONS = ("ensemble", "chunk")
@@ -106,15 +106,6 @@ def prompt_table(policy: Policy, instructions: tuple[str, ...]) -> tuple[jax.Arr
     """Token ids and masks of every instruction of a suite, (num_instructions, T)."""
     ids, mask = policy.prompt(list(instructions))
     return jnp.asarray(ids), jnp.asarray(mask, bool)
-
-
-def resize_frames(images: jax.Array, size: int) -> jax.Array:
-    """(B, H, W, 3) uint8 -> (B, size, size, 3) uint8; identity when already at size (the usual case:
-    eval renders at the model's resolution)."""
-    if images.shape[1:3] == (size, size):
-        return images
-    out = jax.image.resize(images.astype(jnp.float32), (images.shape[0], size, size, 3), "linear", antialias=True)
-    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
 
 
 def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = InferenceSettings(),
@@ -222,4 +213,4 @@ def load_policy(path: str, **kwargs) -> Policy:
 
 
 __all__ = ["EXECUTIONS", "InferenceSettings", "GripperState", "LoopState", "gripper_command", "gripper_init",
-           "learned_policy", "load_policy", "prompt_table", "resize_frames"]
+           "learned_policy", "load_policy", "prompt_table"]
