@@ -96,6 +96,25 @@ def test_params_tool_reports_a_bad_override_in_one_line():
 
 
 @pytest.mark.parametrize("args, message", [
+    (["train.py", "--config", "configs/nope.py:tiny", "--workdir", "unused"],
+     "error: --config=configs/nope.py:tiny: [Errno 2] No such file or directory: 'configs/nope.py'; expected a "
+     "config file and variant such as configs/post_train.py:tiny."),
+    (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:huge"],
+     "error: --config=configs/post_train.py:huge: unknown config variant 'huge'; expected one of tiny, qwen05b, "
+     "llama7b."),
+    (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:tiny", "--config.train.stepz=3"],
+     "error: --config.train.stepz: the config has no field 'stepz'; did you mean 'steps'?"),
+    (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:tiny", "--config.train.steps=abc"],
+     "error: --config.train.steps=abc: invalid literal for int() with base 10: 'abc'"),
+])
+def test_config_file_and_override_mistakes_are_one_line(args, message):
+    """ml_collections would print its loader's traceback, or defer a missing file's error to the first use."""
+    out = _run(*args)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert out.stderr.strip().splitlines()[-1] == message and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("args, message", [
     (["--policy", "oracle"], "--policy='oracle'; expected one of"),
     (["--suite", "kitchen"], "--suite='kitchen'; expected one of"),
     (["--trials_per_task", "-1"], "--trials_per_task=-1 must be >= 0"),
