@@ -58,7 +58,8 @@ def save_converted(out_dir: str | Path, kind: str, model: dict[str, Any], params
 
 def read_meta(directory: str | Path) -> dict[str, Any]:
     path = Path(directory) / "config.json"
-    meta = read_json(path, "a directory written by `python -m cronus_jax.weights.convert`")
+    meta = read_json(path, "a directory written by `python -m cronus_jax.weights.convert` or `python -m "
+                     "cronus_jax.train.export`")
     if meta.get("format") != FORMAT or meta.get("kind") not in KINDS:
         raise ValueError(f"{path} is not a converted-weights config (format={meta.get('format')!r}, "
                          f"kind={meta.get('kind')!r}); expected format {FORMAT!r}.")
