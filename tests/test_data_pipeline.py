@@ -297,6 +297,13 @@ def test_the_sim_source_generates_real_expert_demos_once_then_reuses_them(tmp_pa
     found = demos.dataset_dir(tmp_path / "cache" / key, "widowx_bridge")
     statistics = json.loads((found / "dataset_statistics.json").read_text())
     assert statistics["num_trajectories"] == 2 and statistics["num_transitions"] > 4
+    import tensorflow_datasets as tfds
+
+    episodes = tfds.builder_from_directory(str(found)).as_dataset(split="train")
+    gripper = np.concatenate([np.stack([step["action"][6] for step in episode["steps"].as_numpy_iterator()])
+                              for episode in episodes])
+    # bridge_dataset's convention, not the WidowX controller's +1 open / -1 close: the grasp closes (0), it starts open (1)
+    assert gripper.min() == 0.0 and gripper.max() == 1.0, np.unique(gripper)
     with pytest.raises(ConfigError, match="data.sim_tasks='fly_away'"):
         demos.ensure_demos(str(tmp_path / "cache"), "widowx_bridge", ("fly_away",), 2, 32)
     monkeypatch.setattr("cronus_jax.data.generate.generate", lambda *a, **k: pytest.fail("regenerated a cached set"))

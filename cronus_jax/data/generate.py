@@ -8,7 +8,8 @@ suites: LIBERO layout), with `dataset_statistics.json`, ready for
 
 The episodes come from `cronus_jax.sim.rollout.expert_episodes(suite, episodes, seed, image_size)`, which yields
 canonical episode dicts (cronus_jax.data.writer): {"images": {camera: (T, H, W, 3) uint8}, "state": (T, P),
-"action": (T, 7) in the robot's native convention, "instruction": str}. Cameras carry the layout's names
+"action": (T, 7) in the convention of the dataset the suite mirrors (bridge's gripper in [0, 1], 1 = open),
+"instruction": str}. Cameras carry the layout's names
 (`image_0` for the WidowX third-person view); a single camera of another name is taken as the primary view.
 """
 

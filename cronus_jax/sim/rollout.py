@@ -182,13 +182,23 @@ def interleaved_trials(task_of_trial: np.ndarray, task_ids: list[int]) -> np.nda
     return np.asarray([p[i] for i in range(longest) for p in per_task if i < len(p)])
 
 
+def dataset_actions(actions: np.ndarray, gripper_mode: str) -> np.ndarray:
+    """Commanded actions (T, 7) -> the convention of the dataset the suite mirrors. Only WidowX differs:
+    its controller takes +1 open / -1 close, bridge_dataset stores an absolute gripper in [0, 1] with
+    1 = open. The Google robot's relative command and the Franka's +1 close are already fractal's and
+    LIBERO's."""
+    if gripper_mode != "open_positive":
+        return actions
+    return np.concatenate([actions[:, :6], (actions[:, 6:] + 1.0) / 2.0], axis=-1)
+
+
 def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 224, batch_size: int = 16,
                     successful_only: bool = True, tail_steps: int = 3, tasks: tuple[str, ...] | None = None,
                     max_steps: int | None = None) -> Iterator[dict]:
     """Scripted-expert demonstrations for the data writer, as canonical episode dicts::
 
         {"images": {camera: (T, H, W, 3) uint8}, "state": (T, 7) xyz, rpy (from home), gripper opening (1 open),
-         "action": (T, 7) the commanded delta actions (robot's native gripper sign),
+         "action": (T, 7) the commanded delta actions, in the mirrored dataset's convention (`dataset_actions`),
          "instruction": str, "task": str, "trial_id": int, "success": bool}
 
     Trials cycle through the suite's tasks (or `tasks`), alternating between them; each episode stops
@@ -231,7 +241,8 @@ def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 
             task = int(env.task.trials["task"][tid])
             yield {"images": {c: np.asarray(out[c][i, :length]) for c in cams},
                    "state": np.concatenate([proprio[:, :6], 1.0 - proprio[:, 6:7]], -1).astype(np.float32),
-                   "action": np.asarray(out["actions"][i, :length], np.float32),
+                   "action": dataset_actions(np.asarray(out["actions"][i, :length], np.float32),
+                                             env.controller.gripper_mode),
                    "instruction": env.task.instructions[task], "task": env.task.task_names[task],
                    "trial_id": int(tid), "success": ok}
             made += 1
