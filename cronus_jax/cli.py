@@ -47,7 +47,7 @@ def _root_message(error: BaseException) -> str:
 def _unknown_field(error: LookupError | AttributeError, argv: list[str]) -> str:
     """The message for a `--config.a.b=...` override of a field the config does not have."""
     field = _root_message(error).strip("'\"")  # a KeyError's text is the key's repr
-    override = next((a.split("=", 1)[0] for a in argv if re.match(rf"--\w+(\.\w+)*\.{re.escape(field)}\b", a)),
+    override = next((name for name in (a.split("=", 1)[0] for a in argv) if field in name.split(".")[1:]),
                     "a --config override")
     hint = re.search(r'Did you mean "([^"]+)"', str(error))
     return (f"{override}: the config has no field '{field}'" + (f"; did you mean '{hint.group(1)}'?" if hint else "."))

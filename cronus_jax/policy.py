@@ -26,7 +26,7 @@ from cronus_jax.weights import store
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
 
 
-@functools.partial(jax.jit, static_argnums=1)  # 10 ms for a 480x640 frame on a 2-core CPU, 17 ms unjitted
+@functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
 def resize_frames(images: jax.Array, size: int) -> jax.Array:
     """(B, H, W, 3) uint8 -> (B, size, size, 3) uint8 by the training pipeline's resize (lanczos3 with
     antialiasing, rounded; `data.pipeline.resize` in TensorFlow), so a policy sees camera frames resampled
