@@ -50,6 +50,7 @@ flags.DEFINE_bool("release_guidance", False, "guide only the first action_dim ch
 flags.DEFINE_enum("execution", "ensemble", ["ensemble", "chunk"], "adaptive ensemble, or execute chunks (LIBERO)")
 flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the Google robot)")
 flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
+flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
 FLAGS = flags.FLAGS
@@ -120,13 +121,15 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
         policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
         return env, policy, FLAGS.policy
     from cronus_jax.evaluation import policy_loop
+    from cronus_jax.policy import InferenceSettings
 
-    settings = policy_loop.InferenceSettings(
+    settings = InferenceSettings(
         sample_steps=FLAGS.sample_steps, guidance_scale=FLAGS.guidance_scale, release_guidance=FLAGS.release_guidance,
-        execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps)
-    loaded = policy_loop.load_policy(FLAGS.checkpoint)
+        execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
+        crop_area=FLAGS.crop_area)
+    loaded = policy_loop.load_policy(FLAGS.checkpoint, settings=settings)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
-    return env, policy_loop.learned_policy(loaded, env, settings, FLAGS.camera), FLAGS.checkpoint
+    return env, policy_loop.learned_policy(loaded, env, FLAGS.camera), FLAGS.checkpoint
 
 
 def video_key(env: Any, policy: Any) -> str:

@@ -27,7 +27,6 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax import actions as act  # noqa: E402
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
@@ -161,21 +160,21 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
         ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, 1000)
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
-        fifo = cronus.fifo_init(batch, config, jnp.bfloat16)
-        ensemble = act.ensemble_init(batch, 7, config.decoder.chunk_length, config.decoder.action_dim)
-        step = jax.jit(lambda p, f, e, x, i, m, r: policy.control_step(model, p, f, e, x, i, m, r, unroll=unroll),
-                       donate_argnums=(1, 2))
+        settings = policy.InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
+        state = policy.act_init(batch, config, 7, settings)
+        step = jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
+                       donate_argnums=(1,))
         start = time.perf_counter()
-        compiled = step.lower(params, fifo, ensemble, images, ids, mask, jax.random.key(3)).compile()
+        compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
         compile_s = time.perf_counter() - start
         print(f"# {variant} batch {batch}: compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         xla_flops = float(cost.get("flops", float("nan")))
-        state = {"fifo": fifo, "ensemble": ensemble}
+        carried = {"state": state}
 
         def run(p, x, i, m, r):
-            action, _, state["fifo"], state["ensemble"] = compiled(p, state["fifo"], state["ensemble"], x, i, m, r)
+            action, carried["state"] = compiled(p, carried["state"], x, i, m, r)
             return action
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)

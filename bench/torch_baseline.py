@@ -5,7 +5,7 @@ attention, a DiT written here), to be timed in the same call on the same card.
     python bench/torch_baseline.py --variants qwen05b llama7b --batches 1 8 64 --out torch_inference.json
     python bench/torch_baseline.py --train --train_batches 8 16 32 --jax_flops_json train.json --out torch_train.json
 
-Inference step (policy.control_step): both ViTs on the current frame (patch tokens of the second-to-last
+Inference step (policy.act_step): both ViTs on the current frame (patch tokens of the second-to-last
 block), the fused-GELU projector, the LLM on [first prompt token, 256 patches, rest of the 32-token
 prompt], the last position's hidden state (no LM head), the FIFO of M - 1 past features, modulator + DiT
 under 10 DDIM steps with guidance 1.5 (conditional and unconditional passes batched as 2B), the adaptive

@@ -1,17 +1,19 @@
 """The policy a robot (or a simulator, or the server) calls: load a bundle, `reset()`, `step(image,
 instruction) -> action`.
 
-One compiled step per batch size: resize to the model's resolution, one backbone pass on the current
-frame, the FIFO of past features, DDIM with guidance, the adaptive ensemble over recent chunks, and
-unnormalisation with the bundle's dataset statistics (identity where the bundle has none). The history
-resets on `reset()` and whenever the instruction changes.
+One compiled step per batch size: resize to the model's resolution (and an optional centre crop), one
+backbone pass on the current frame, the FIFO of past features, DDIM with guidance, the adaptive ensemble
+over recent chunks or chunked execution, and unnormalisation with the bundle's dataset statistics
+(identity where the bundle has none). The history resets on `reset()` and whenever the instruction
+changes. The evaluation loop (`evaluation.policy_loop`) runs the same pure step (`act_step`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -20,10 +22,11 @@ import numpy as np
 from cronus_jax import actions as act
 from cronus_jax import text
 from cronus_jax.model import cronus
-from cronus_jax.model.config import CronusConfig
+from cronus_jax.model.config import ConfigError, CronusConfig
 from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
+EXECUTIONS = ("ensemble", "chunk")
 
 
 @functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
@@ -46,16 +49,116 @@ def action_bounds(statistics: dict | None, action_dim: int) -> tuple[jax.Array, 
     return (jnp.asarray(stats["q01"], jnp.float32), jnp.asarray(stats["q99"], jnp.float32), jnp.asarray(mask, bool))
 
 
-def control_step(model: cronus.CronusVLA, params: Any, fifo: cronus.FeatureFifo, ensemble: act.EnsembleState,
-                 images: jax.Array, ids: jax.Array, mask: jax.Array, rng: jax.Array, *, alpha: float = 0.1,
-                 bounds: tuple | None = None, **sample_kwargs):
-    """One pure control step: backbone on the current frame + FIFO, DDIM with guidance, the adaptive
-    ensemble, unnormalisation -> (action (B, A), normalised chunk (B, K, A), fifo, ensemble)."""
-    chunk, fifo = cronus.policy_step(model, params, fifo, images, ids, mask, rng, **sample_kwargs)
-    action, ensemble = act.ensemble_step(ensemble, chunk, alpha)
-    if bounds is not None:
-        action = act.unnormalize(action, *bounds)
-    return action, chunk, fifo, ensemble
+@functools.partial(jax.jit, static_argnums=1)
+def center_crop(images: jax.Array, area: float) -> jax.Array:
+    """(B, S, S, 3) uint8 -> the centre square holding `area` of the frame, resized back to S x S by bilinear
+    sampling, as OpenVLA-style LIBERO evaluation does (`tf.image.crop_and_resize`, corner-aligned) for
+    policies trained with random resized crops of that scale. Identity for area 1."""
+    if area == 1.0:
+        return images
+    s = images.shape[1]
+    side = area ** 0.5
+    start, stop = np.float32((1.0 - side) / 2.0), np.float32((1.0 + side) / 2.0)  # the box, as float32
+    scale = (stop - start) * np.float32(s - 1) / np.float32(s - 1)
+    coords = start * np.float32(s - 1) + jnp.arange(s, dtype=jnp.float32) * scale  # crop_and_resize's samples
+    low = jnp.floor(coords).astype(jnp.int32)
+    high = jnp.minimum(low + 1, s - 1)
+    frac = coords - low
+
+    def lerp(x: jax.Array, axis: int) -> jax.Array:
+        shape = [1] * x.ndim
+        shape[axis] = s
+        a = jnp.take(x, low, axis=axis)
+        return a + (jnp.take(x, high, axis=axis) - a) * frac.reshape(shape)
+
+    out = lerp(lerp(images.astype(jnp.float32), 2), 1)  # across, then down: crop_and_resize's order
+    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+
+
+def model_frames(images: jax.Array, size: int, crop_area: float = 1.0) -> jax.Array:
+    """Camera frames -> what the model sees: the training resize, then the evaluation centre crop if any."""
+    return center_crop(resize_frames(images, size), crop_area)
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceSettings:
+    """How the policy acts; the defaults are the paper's SimplerEnv evaluation settings. Serving and the
+    evaluation loop take the same settings."""
+
+    sample_steps: int = 10
+    guidance_scale: float = 1.5
+    release_guidance: bool = False  # guide only the first action_dim chunk steps, as the release does
+    execution: str = "ensemble"  # "ensemble" (SimplerEnv) or "chunk" (LIBERO: execute chunk_steps, then replan)
+    horizon: int | None = None  # ensemble horizon; None: the robot's (7 WidowX, 2 Google robot; 7 when serving)
+    alpha: float = 0.1
+    chunk_steps: int = 8
+    crop_area: float = 1.0  # centre crop keeping this fraction of the frame (LIBERO evaluation: 0.9)
+
+    def check(self, chunk_length: int) -> "InferenceSettings":
+        if self.execution not in EXECUTIONS:
+            raise ConfigError(f"execution={self.execution!r}; expected one of {EXECUTIONS}.")
+        if self.sample_steps < 1:
+            raise ConfigError(f"sample_steps={self.sample_steps} must be >= 1.")
+        if self.horizon is not None and self.horizon < 1:
+            raise ConfigError(f"horizon={self.horizon} must be >= 1.")
+        if not 1 <= self.chunk_steps <= chunk_length:
+            raise ConfigError(f"chunk_steps={self.chunk_steps} must be in [1, {chunk_length}] (the model's chunk).")
+        if not 0.0 < self.crop_area <= 1.0:
+            raise ConfigError(f"crop_area={self.crop_area} must be in (0, 1] (the fraction of the frame kept).")
+        return self
+
+    def sample_kwargs(self, config: CronusConfig) -> dict[str, Any]:
+        return dict(sample_steps=self.sample_steps, guidance_scale=self.guidance_scale,
+                    guided_steps=cronus.release_guided_steps(config) if self.release_guidance else None)
+
+
+class ActState(NamedTuple):
+    """A batch of episodes' history: past features, recent chunks (ensemble), the chunk being executed."""
+
+    fifo: cronus.FeatureFifo
+    ensemble: act.EnsembleState
+    chunk: jax.Array  # (B, K, A) the newest planned chunk, normalised
+    chunk_age: jax.Array  # (B,) int32 steps since it was planned
+
+
+def act_init(batch: int, config: CronusConfig, horizon: int, settings: InferenceSettings) -> ActState:
+    k, a = config.decoder.chunk_length, config.decoder.action_dim
+    return ActState(cronus.fifo_init(batch, config, jnp.float32), act.ensemble_init(batch, horizon, k, a),
+                    jnp.zeros((batch, k, a)), jnp.full((batch,), settings.chunk_steps, jnp.int32))
+
+
+def act_reset(state: ActState, new: jax.Array, settings: InferenceSettings) -> ActState:
+    """Forget the history of the rows where `new` (episode reset, changed instruction)."""
+    return ActState(cronus.fifo_reset(state.fifo, new), act.ensemble_reset(state.ensemble, new), state.chunk,
+                    jnp.where(new, settings.chunk_steps, state.chunk_age))
+
+
+def act_step(model: cronus.CronusVLA, params: Any, state: ActState, images: jax.Array, ids: jax.Array,
+             mask: jax.Array, rng: jax.Array, settings: InferenceSettings, **sample_kwargs
+             ) -> tuple[jax.Array, ActState]:
+    """One pure control step on frames at the model's size -> (normalised action (B, A), state).
+
+    Ensemble execution: every step runs the backbone on the current frame with the FIFO, samples a chunk
+    (DDIM + guidance) and executes the adaptive ensemble of recent chunks. Chunk execution: `chunk_steps`
+    actions of each chunk are executed, and the model runs only on steps where some row must replan (a
+    real `cond`: rows usually replan together), so the FIFO holds the planning frames' features.
+    `sample_kwargs` override the settings' (`unroll` for benchmarks)."""
+    sample_kwargs = {**settings.sample_kwargs(model.config), **sample_kwargs}
+    if settings.execution == "ensemble":
+        chunk, fifo = cronus.policy_step(model, params, state.fifo, images, ids, mask, rng, **sample_kwargs)
+        action, ensemble = act.ensemble_step(state.ensemble, chunk, settings.alpha)
+        return action, ActState(fifo, ensemble, chunk, jnp.zeros_like(state.chunk_age))
+    replan = state.chunk_age >= settings.chunk_steps
+
+    def plan(_):
+        chunk, fifo = cronus.policy_step(model, params, state.fifo, images, ids, mask, rng, **sample_kwargs)
+        keep = lambda n, o: jnp.where(replan.reshape(replan.shape + (1,) * (o.ndim - 1)), n, o)  # noqa: E731
+        return keep(chunk, state.chunk), jax.tree_util.tree_map(keep, fifo, state.fifo)
+
+    chunk, fifo = jax.lax.cond(jnp.any(replan), plan, lambda _: (state.chunk, state.fifo), None)
+    age = jnp.where(replan, 0, state.chunk_age)
+    action = jnp.take_along_axis(chunk, age[:, None, None], axis=1)[:, 0]
+    return action, ActState(fifo, state.ensemble, chunk, age + 1)
 
 
 def _tokenizer(spec: dict) -> Any:
@@ -63,13 +166,17 @@ def _tokenizer(spec: dict) -> Any:
 
 
 class Policy:
+    """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
+    centre crop. The ensemble horizon defaults to WidowX's 7."""
+
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
-                 statistics: dict | None = None, *, horizon: int = 7, alpha: float = 0.1, seed: int = 0,
-                 dtype=jnp.bfloat16):
+                 statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
+                 seed: int = 0, dtype=jnp.bfloat16):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
+        self.settings = settings.check(config.decoder.chunk_length)
+        self.horizon = settings.horizon or 7
         self.model = cronus.CronusVLA(config, dtype)
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
-        self.horizon, self.alpha = horizon, alpha
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
         self._step = jax.jit(self._pure_step)
@@ -96,10 +203,8 @@ class Policy:
                    assets.get("prompt_format", "bytes"), assets.get("statistics"), **kwargs)
 
     def reset(self, batch: int = 1) -> None:
-        c = self.config
         self.batch = batch
-        self.fifo = cronus.fifo_init(batch, c, jnp.float32)
-        self.ensemble = act.ensemble_init(batch, self.horizon, c.decoder.chunk_length, c.decoder.action_dim)
+        self.state = act_init(batch, self.config, self.horizon, self.settings)
         self.instructions: list[str] | None = None
         self.steps = 0
 
@@ -108,22 +213,30 @@ class Policy:
         length = -(-max(len(x) for x in ids) // PROMPT_BUCKET) * PROMPT_BUCKET
         return text.pad_batch(ids, self.tokenizer.pad_id, length)
 
-    def _pure_step(self, params, fifo, ensemble, images, ids, mask, rng):
-        return control_step(self.model, params, fifo, ensemble, images, ids, mask, rng, alpha=self.alpha,
-                            bounds=self.bounds)
+    def _pure_step(self, params, state, images, ids, mask, rng):
+        action, state = act_step(self.model, params, state, images, ids, mask, rng, self.settings)
+        if self.bounds is not None:
+            action = act.unnormalize(action, *self.bounds)
+        return action, state
 
     def prepare(self, images: np.ndarray) -> np.ndarray:
-        """(H, W, 3) or (B, H, W, 3) uint8 RGB at any size -> (B, S, S, 3) uint8 at the model's size."""
+        """(H, W, 3) or (B, H, W, 3) uint8 RGB at any size -> (B, S, S, 3) uint8, what the model sees."""
         images = np.asarray(images)
         if images.ndim == 3:
             images = images[None]
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
             raise ValueError(f"image has shape {images.shape} and dtype {images.dtype}; expected uint8 RGB "
                              "(H, W, 3) or (B, H, W, 3).")
-        return np.asarray(resize_frames(images, self.config.image_size))
+        return np.asarray(model_frames(images, self.config.image_size, self.settings.crop_area))
+
+    @property
+    def last_chunk(self) -> jax.Array:
+        """(B, K, A) the newest planned chunk, normalised."""
+        return self.state.chunk
 
     def step(self, image: np.ndarray, instruction: str | Sequence[str]) -> np.ndarray:
-        """-> the action to execute now, (A,) for one image or (B, A) for a batch."""
+        """-> the action to execute now, (A,) for one image or (B, A) for a batch, unnormalised, with the
+        gripper in the dataset convention (1 = open)."""
         images = self.prepare(image)
         single = np.asarray(image).ndim == 3
         instructions = [instruction] * len(images) if isinstance(instruction, str) else list(instruction)
@@ -133,13 +246,12 @@ class Policy:
             self.reset(len(images))
         if self.instructions is not None and instructions != self.instructions:
             changed = jnp.asarray([a != b for a, b in zip(instructions, self.instructions)])
-            self.fifo = cronus.fifo_reset(self.fifo, changed)
-            self.ensemble = act.ensemble_reset(self.ensemble, changed)
+            self.state = act_reset(self.state, changed, self.settings)
         self.instructions = instructions
         ids, mask = self.prompt(instructions)
         rng = jax.random.fold_in(self.rng, self.steps)
-        action, self.last_chunk, self.fifo, self.ensemble = self._step(
-            self.params, self.fifo, self.ensemble, jnp.asarray(images), jnp.asarray(ids), jnp.asarray(mask), rng)
+        action, self.state = self._step(self.params, self.state, jnp.asarray(images), jnp.asarray(ids),
+                                        jnp.asarray(mask), rng)
         self.steps += 1
         action = np.asarray(action)
         return action[0] if single else action

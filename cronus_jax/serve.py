@@ -1,8 +1,13 @@
 """A policy server on localhost: msgpack over HTTP, with a health check and the timing in each reply.
 
     python -m cronus_jax.serve --bundle bundle/ --port 8765
+    python -m cronus_jax.serve --bundle libero_bundle/ --execution chunk --chunk_steps 8 --crop_area 0.9
 
-    GET  /health                                     -> {"status": "ok", "model": {...}}
+The inference flags are eval.py's (DDIM steps, guidance, ensemble or chunk execution, centre crop), so a
+served policy acts as it was evaluated. The returned action is unnormalised, its gripper in the dataset
+convention (1 = open); the robot's own gripper command is the client's to make.
+
+    GET  /health                                     -> {"status": "ok", "model": {..., "settings"}}
     POST /reset  {"batch": 1}                        -> {"status": "ok"}
     POST /act    {"image": {"shape", "dtype", "data"}, "instruction": str}
                                                      -> {"action": [...], "timing_ms": {"policy", "total"}}
@@ -14,6 +19,7 @@ one at a time, since the policy keeps each episode's history. `PolicyClient` is 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import http.client
 import json
 import sys
@@ -149,14 +155,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bundle", required=True)
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--sample_steps", type=int, default=10, help="DDIM steps")
+    parser.add_argument("--guidance_scale", type=float, default=1.5, help="classifier-free guidance scale")
+    parser.add_argument("--release_guidance", action="store_true",
+                        help="guide only the first action_dim chunk steps, as the official release")
+    parser.add_argument("--execution", default="ensemble", help="'ensemble' (adaptive) or 'chunk' (LIBERO)")
+    parser.add_argument("--horizon", type=int, default=7, help="ensemble horizon (Google robot: 2)")
+    parser.add_argument("--chunk_steps", type=int, default=8, help="actions executed per chunk with --execution chunk")
+    parser.add_argument("--crop_area", type=float, default=1.0,
+                        help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
     args = parser.parse_args(argv)
-    from cronus_jax.policy import Policy
+    from cronus_jax.policy import InferenceSettings, Policy
 
+    settings = InferenceSettings(sample_steps=args.sample_steps, guidance_scale=args.guidance_scale,
+                                 release_guidance=args.release_guidance, execution=args.execution,
+                                 horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
     try:
-        policy = Policy.load(args.bundle)
+        policy = Policy.load(args.bundle, settings=settings, seed=args.seed)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
-                                                            "image_size": policy.config.image_size})
-    except (FileNotFoundError, ValueError) as e:
+                                                            "image_size": policy.config.image_size,
+                                                            "settings": dataclasses.asdict(policy.settings)})
+    except (FileNotFoundError, ValueError) as e:  # ConfigError (bad settings) is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps({"serving": f"http://{args.host}:{server.server_address[1]}"}), flush=True)

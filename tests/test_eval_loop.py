@@ -16,7 +16,7 @@ import pytest
 
 from cronus_jax import robustness
 from cronus_jax.evaluation import policy_loop
-from cronus_jax.policy import Policy
+from cronus_jax.policy import InferenceSettings, Policy
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA = "cam"
@@ -70,14 +70,18 @@ def _run(policy, frames, steps, tasks, trial=None):
         state = EnvState(PS(jnp.asarray(steps[i], jnp.int32), trial or {}), {"task": jnp.asarray(tasks[i])},
                          {CAMERA: jnp.asarray(frames[i])})
         action, ls = step_fn(policy.params, ls, state, jax.random.fold_in(jax.random.key(0), i))
-        out.append((np.asarray(action), policy.record(ls)["delivered"], np.asarray(ls.fifo.count), np.asarray(ls.chunk)))
+        out.append((np.asarray(action), policy.record(ls)["delivered"], np.asarray(ls.act.fifo.count),
+                    np.asarray(ls.act.chunk)))
     return out
 
 
-def test_loop_step_equals_the_serving_policy(bundle):
-    """Ensemble execution in the loop == Policy.step called per frame (same keys), gripper mapped to +-1."""
-    served = Policy.load(bundle)
-    loop = policy_loop.learned_policy(Policy.load(bundle), _env())
+@pytest.mark.parametrize("settings", [InferenceSettings(),
+                                      InferenceSettings(execution="chunk", chunk_steps=2, crop_area=0.9)],
+                         ids=["ensemble", "chunk_cropped"])
+def test_loop_step_equals_the_serving_policy(bundle, settings):
+    """The loop's step == Policy.step called per frame (same keys and settings), gripper mapped to +-1."""
+    served = Policy.load(bundle, settings=settings)
+    loop = policy_loop.learned_policy(Policy.load(bundle, settings=settings), _env())
     frames = _frames(3, 1)
     out = _run(loop, frames, [[0], [1], [2]], [[0]] * 3)
     for i in range(3):
@@ -85,12 +89,13 @@ def test_loop_step_equals_the_serving_policy(bundle):
         got = out[i][0][0]
         np.testing.assert_allclose(got[:6], expected[:6], atol=2e-5)
         assert got[6] == (1.0 if expected[6] > 0.5 else -1.0)
-    assert list(out[-1][2]) == [3]  # the FIFO filled one feature per step
+    # ensemble: one feature enters the FIFO per step; chunk: only on the planning steps 0 and 2
+    assert list(out[-1][2]) == ([3] if settings.execution == "ensemble" else [2])
 
 
 def test_chunk_execution_replans_every_chunk_steps_and_history_resets(bundle):
-    settings = policy_loop.InferenceSettings(execution="chunk", chunk_steps=3)
-    loop = policy_loop.learned_policy(Policy.load(bundle), _env(("a", "b")), settings)
+    settings = InferenceSettings(execution="chunk", chunk_steps=3)
+    loop = policy_loop.learned_policy(Policy.load(bundle, settings=settings), _env(("a", "b")))
     frames = _frames(7, 2)
     # row 0: one episode of 7 steps; row 1: its instruction changes at step 4 (a new history)
     out = _run(loop, frames, [[i, i] for i in range(7)], [[0, 0]] * 4 + [[0, 1]] * 3)
@@ -163,9 +168,11 @@ def test_bad_inference_settings_are_refused():
     from cronus_jax.model.config import ConfigError
 
     with pytest.raises(ConfigError, match="execution="):
-        policy_loop.InferenceSettings(execution="chunky").check(16)
+        InferenceSettings(execution="chunky").check(16)
     with pytest.raises(ConfigError, match=r"chunk_steps=20 must be in \[1, 16\]"):
-        policy_loop.InferenceSettings(chunk_steps=20).check(16)
+        InferenceSettings(chunk_steps=20).check(16)
+    with pytest.raises(ConfigError, match=r"crop_area=0.0 must be in \(0, 1\]"):
+        InferenceSettings(crop_area=0.0).check(16)
     with pytest.raises(ConfigError, match="no such file"):
         policy_loop.load_policy("/nonexistent/bundle")
 

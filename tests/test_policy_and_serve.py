@@ -66,15 +66,33 @@ def test_camera_frames_are_resized_as_the_training_pipeline_resizes(bundle):
     assert np.abs(area - policy.prepare(wide)[0]).mean() > 2  # the two resamplings differ on a noisy frame
 
 
+def test_centre_crop_equals_tensorflow_crop_and_resize():
+    """The evaluation centre crop (LIBERO-style) samples as `tf.image.crop_and_resize` does on the centred box
+    of that area, within one grey level; area 1 is the identity."""
+    import tensorflow as tf
+
+    from cronus_jax.policy import center_crop
+
+    frames = np.random.default_rng(4).integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
+    for area in (0.9, 0.5):
+        side = area ** 0.5
+        lo, hi = (1 - side) / 2, (1 + side) / 2
+        want = tf.image.crop_and_resize(frames.astype(np.float32), [[lo, lo, hi, hi]] * 2, [0, 1], (224, 224))
+        want = np.clip(np.round(want.numpy()), 0, 255)
+        ours = np.asarray(center_crop(frames, area))
+        assert ours.dtype == np.uint8 and np.abs(ours - want).max() <= 1 and np.mean(ours != want) < 1e-3, area
+    np.testing.assert_array_equal(np.asarray(center_crop(frames, 1.0)), frames)
+
+
 def test_policy_steps_and_resets_on_a_new_instruction(bundle):
     policy = Policy.load(bundle)
     frames = _frames(3)
     a0 = policy.step(frames[0], "push the red block to the green square")
     assert a0.shape == (7,) and np.all(np.isfinite(a0))
     policy.step(frames[1], "push the red block to the green square")
-    assert int(policy.fifo.count[0]) == 2
+    assert int(policy.state.fifo.count[0]) == 2
     policy.step(frames[2], "move the red block onto the green square")
-    assert int(policy.fifo.count[0]) == 1 and int(policy.ensemble.count[0]) == 1
+    assert int(policy.state.fifo.count[0]) == 1 and int(policy.state.ensemble.count[0]) == 1
     with pytest.raises(ValueError, match=r"expected uint8 RGB"):
         policy.step(frames[0].astype(np.float32), "push")
 
@@ -107,3 +125,13 @@ def test_server_round_trip_equals_the_in_process_policy(bundle):
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
+    from cronus_jax.serve import main
+
+    assert main(["--bundle", str(bundle), "--crop_area", "1.5"]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: crop_area=1.5 must be in (0, 1] (the fraction of the frame kept).\n"
+    assert main(["--bundle", str(bundle), "--execution", "chunky"]) == 2
+    assert "execution='chunky'; expected one of ('ensemble', 'chunk')" in capsys.readouterr().err

@@ -11,7 +11,6 @@ its instruction changes.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -19,38 +18,12 @@ import jax.numpy as jnp
 
 from cronus_jax import actions as act
 from cronus_jax import robustness
-from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import Policy, control_step, resize_frames
+from cronus_jax.policy import ActState, Policy, act_init, act_reset, act_step, model_frames
 from cronus_jax.sim.rollout import BatchPolicy
 
-EXECUTIONS = ("ensemble", "chunk")
 STICKY_REPEATS = 10  # Google robot: a gripper change is held for this many steps (SimplerEnv)
 DEFAULT_HORIZON = {"open_positive": 7, "relative": 2, "close_positive": 7}
-
-
-@dataclasses.dataclass(frozen=True)
-class InferenceSettings:
-    """How the policy acts in the loop; the defaults are the paper's evaluation settings."""
-
-    sample_steps: int = 10
-    guidance_scale: float = 1.5
-    release_guidance: bool = False  # guide only the first action_dim chunk steps, as the release does
-    execution: str = "ensemble"  # "ensemble" (SimplerEnv) or "chunk" (LIBERO: execute chunk_steps, then replan)
-    horizon: int | None = None  # ensemble horizon; None: 7 for WidowX, 2 for the Google robot
-    alpha: float = 0.1
-    chunk_steps: int = 8
-
-    def check(self, chunk_length: int) -> "InferenceSettings":
-        if self.execution not in EXECUTIONS:
-            raise ConfigError(f"execution={self.execution!r}; expected one of {EXECUTIONS}.")
-        if self.sample_steps < 1:
-            raise ConfigError(f"sample_steps={self.sample_steps} must be >= 1.")
-        if self.horizon is not None and self.horizon < 1:
-            raise ConfigError(f"horizon={self.horizon} must be >= 1.")
-        if not 1 <= self.chunk_steps <= chunk_length:
-            raise ConfigError(f"chunk_steps={self.chunk_steps} must be in [1, {chunk_length}] (the model's chunk).")
-        return self
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -93,10 +66,7 @@ def gripper_command(mode: str, g: jax.Array, state: GripperState, first: jax.Arr
 
 
 class LoopState(NamedTuple):
-    fifo: cronus.FeatureFifo
-    ensemble: act.EnsembleState
-    chunk: jax.Array  # (B, K, A) the chunk being executed (chunk execution)
-    chunk_age: jax.Array  # (B,) steps since it was planned
+    act: ActState
     gripper: GripperState
     frames: robustness.DisturbanceState
     task: jax.Array  # (B,) the instruction id of the previous step (-1: none yet)
@@ -108,16 +78,14 @@ def prompt_table(policy: Policy, instructions: tuple[str, ...]) -> tuple[jax.Arr
     return jnp.asarray(ids), jnp.asarray(mask, bool)
 
 
-def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = InferenceSettings(),
-                   camera: str | None = None) -> BatchPolicy:
-    """The BatchPolicy of a loaded `Policy` on `env` (a ManipulationEnv rendering `camera`).
+def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> BatchPolicy:
+    """The BatchPolicy of a loaded `Policy` on `env` (a ManipulationEnv rendering `camera`), acting by the
+    policy's `settings`; an unset ensemble horizon becomes the robot's.
 
     Trials may carry a `"disturbance"` entry (a `robustness.DisturbanceConfig` per trial); without it
     every frame is delivered clean.
     """
-    config = policy.config
-    k, a = config.decoder.chunk_length, config.decoder.action_dim
-    settings = settings.check(k)
+    config, settings = policy.config, policy.settings
     camera = camera or env.task.cameras[0]
     if camera not in env.task.cameras:
         raise ConfigError(f"camera={camera!r}; expected one of the suite's cameras {env.task.cameras}.")
@@ -126,25 +94,18 @@ def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = Infer
     mode = env.controller.gripper_mode
     horizon = settings.horizon or DEFAULT_HORIZON[mode]
     ids_table, mask_table = prompt_table(policy, env.task.instructions)
-    size = config.image_size
     frame_shape = (env.image_size, env.image_size, 3)
-    sample_kwargs = dict(sample_steps=settings.sample_steps, guidance_scale=settings.guidance_scale,
-                         guided_steps=cronus.release_guided_steps(config) if settings.release_guidance else None)
     model, bounds = policy.model, policy.bounds
 
     def init(batch: int) -> LoopState:
-        return LoopState(fifo=cronus.fifo_init(batch, config, jnp.float32),
-                         ensemble=act.ensemble_init(batch, horizon, k, a),
-                         chunk=jnp.zeros((batch, k, a)), chunk_age=jnp.full((batch,), settings.chunk_steps, jnp.int32),
-                         gripper=gripper_init(batch), frames=robustness.init_state(frame_shape, batch),
-                         task=jnp.full((batch,), -1, jnp.int32))
+        return LoopState(act=act_init(batch, config, horizon, settings), gripper=gripper_init(batch),
+                         frames=robustness.init_state(frame_shape, batch), task=jnp.full((batch,), -1, jnp.int32))
 
     def restart(ls: LoopState, new: jax.Array) -> LoopState:
         """Forget every row's history where `new`."""
         where = lambda fresh, old: jnp.where(new.reshape(new.shape + (1,) * (old.ndim - 1)), fresh, old)  # noqa: E731
         fresh = init(new.shape[0])
-        return LoopState(fifo=cronus.fifo_reset(ls.fifo, new), ensemble=act.ensemble_reset(ls.ensemble, new),
-                         chunk=ls.chunk, chunk_age=where(fresh.chunk_age, ls.chunk_age),
+        return LoopState(act=act_reset(ls.act, new, settings),
                          gripper=jax.tree_util.tree_map(where, fresh.gripper, ls.gripper),
                          frames=jax.tree_util.tree_map(where, fresh.frames, ls.frames), task=ls.task)
 
@@ -160,40 +121,17 @@ def learned_policy(policy: Policy, env: Any, settings: InferenceSettings = Infer
             images, frames = jax.vmap(robustness.disturb)(images, disturbance, ls.frames, t)  # per-trial step
         else:
             frames = robustness.DisturbanceState(images, jnp.ones_like(ls.frames.has_frame))
-        images = resize_frames(images, size)
+        images = model_frames(images, config.image_size, settings.crop_area)
         ids, mask = ids_table[task], mask_table[task]
-        if settings.execution == "ensemble":  # exactly the serving Policy's step
-            action, _, fifo, ensemble = control_step(model, params, ls.fifo, ls.ensemble, images, ids, mask, key,
-                                                     alpha=settings.alpha, **sample_kwargs)
-            chunk, age = ls.chunk, ls.chunk_age
-        else:
-            action, chunk, age, fifo = _chunk_action(model, params, ls, images, ids, mask, key, settings.chunk_steps,
-                                                     sample_kwargs)
-            ensemble = ls.ensemble
+        action, act_state = act_step(model, params, ls.act, images, ids, mask, key, settings)  # the serving step
         if bounds is not None:  # the gripper is never normalised: it stays in the dataset convention
             action = act.unnormalize(action, *bounds)
         grip, gripper = gripper_command(mode, action[:, -1], ls.gripper, t == 0)
         action = jnp.concatenate([action[:, :-1], grip[:, None]], axis=-1)
-        return action, LoopState(fifo, ensemble, chunk, age, gripper, frames, task)
+        return action, LoopState(act_state, gripper, frames, task)
 
     return BatchPolicy(init=init, step=step, record=lambda ls: {"delivered": ls.frames.last_frame},
                        params=policy.params)
-
-
-def _chunk_action(model, params, ls: LoopState, images, ids, mask, key, chunk_steps: int, sample_kwargs):
-    """Execute `chunk_steps` actions of each chunk, then plan a new one. The model runs only on steps
-    where some row needs a new chunk (a real `cond`: rows usually replan together)."""
-    replan = ls.chunk_age >= chunk_steps
-
-    def plan(_):
-        chunk, fifo = cronus.policy_step(model, params, ls.fifo, images, ids, mask, key, **sample_kwargs)
-        keep = lambda n, o: jnp.where(replan.reshape(replan.shape + (1,) * (o.ndim - 1)), n, o)  # noqa: E731
-        return keep(chunk, ls.chunk), jax.tree_util.tree_map(keep, fifo, ls.fifo)
-
-    chunk, fifo = jax.lax.cond(jnp.any(replan), plan, lambda _: (ls.chunk, ls.fifo), None)
-    age = jnp.where(replan, 0, ls.chunk_age)
-    action = jnp.take_along_axis(chunk, age[:, None, None], axis=1)[:, 0]
-    return action, chunk, age + 1, fifo
 
 
 def load_policy(path: str, **kwargs) -> Policy:
@@ -212,5 +150,5 @@ def load_policy(path: str, **kwargs) -> Policy:
                       "checkpoints/ (a training workdir).")
 
 
-__all__ = ["EXECUTIONS", "InferenceSettings", "GripperState", "LoopState", "gripper_command", "gripper_init",
+__all__ = ["GripperState", "LoopState", "gripper_command", "gripper_init",
            "learned_policy", "load_policy", "prompt_table"]
