@@ -47,7 +47,7 @@ def write_random_checkpoint(config: CronusConfig, path: Path) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--variant", default="qwen05b")
+    parser.add_argument("--variant", "--config", default="qwen05b", help="model preset (tiny, qwen05b, llama7b)")
     parser.add_argument("--workdir", default="/tmp/convert_bench")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()

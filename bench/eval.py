@@ -53,7 +53,7 @@ def main() -> None:
     from cronus_jax.sim.tasks import make_task
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--variant", default="tiny")
+    p.add_argument("--variant", "--config", default="tiny", help="model preset (tiny, qwen05b, llama7b)")
     p.add_argument("--batches", default="1,4,8")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--repeats", type=int, default=3)

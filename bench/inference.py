@@ -194,7 +194,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--variants", nargs="+", default=["qwen05b", "llama7b"])
+    parser.add_argument("--variants", "--config", nargs="+", default=["qwen05b", "llama7b"])
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")

@@ -459,7 +459,7 @@ def print_table(rows: list[dict]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--variants", nargs="+", default=None, help="default: qwen05b llama7b; with --train: qwen05b")
+    parser.add_argument("--variants", "--config", nargs="+", default=None, help="default: qwen05b llama7b; with --train: qwen05b")
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--modes", nargs="+", default=["eager", "compile"], choices=("eager", "compile"))
     parser.add_argument("--iters", type=int, default=30)

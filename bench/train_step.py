@@ -63,7 +63,7 @@ def synthetic_batch(stage: str, model, batch: int):
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--variant", default="qwen05b")
+    parser.add_argument("--variant", "--config", default="qwen05b", help="model preset (tiny, qwen05b, llama7b)")
     parser.add_argument("--stage", default="post_train", choices=("pretrain", "post_train"))
     parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--iters", type=int, default=10)

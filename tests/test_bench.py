@@ -34,7 +34,7 @@ def _positive(value) -> bool:
 
 
 def test_inference_bench_reports_latency_floors_and_flops():
-    result = run_bench("inference.py", "--variants", "tiny", "--batches", "1", "2", "--iters", "3")
+    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
     rows = result["rows"]
     assert [(r["variant"], r["batch"]) for r in rows] == [("tiny", 1), ("tiny", 2)]
@@ -51,7 +51,7 @@ def test_inference_bench_reports_latency_floors_and_flops():
 
 
 def test_train_step_bench_reports_mfu():
-    result = run_bench("train_step.py", "--variant", "tiny", "--batches", "2", "--iters", "2")
+    result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2")
     (row,) = result["rows"]
     assert (row["variant"], row["stage"], row["per_device_batch"]) == ("tiny", "post_train", 2)
     assert _positive(row["median_s"]) and _positive(row["flops"])
