@@ -13,6 +13,8 @@ cd "$(dirname "$0")/.."
 results="${OUT:-gpu_results}"
 mkdir -p "$results"
 export PYTHONPATH="${PYTHONPATH:+$PYTHONPATH:}$PWD" PYTHONUNBUFFERED=1
+# NVLink multicast stays off (the device image's setting, kept for multi-GPU jobs): it can take shared GPUs down.
+export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
 
 # No GEMM autotuning: the qwen05b training step did not finish compiling in 235 s with it.
 no_autotune="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false"
@@ -36,6 +38,9 @@ job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 -
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
+# #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
+job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
+job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"
 
 if [ "$#" -eq 0 ] || [ "$1" = list ]; then
   for name in "${!limit[@]}"; do echo "$name ${limit[$name]}s: python ${command[$name]}"; done | sort

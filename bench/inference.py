@@ -158,7 +158,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     for batch in batches:
         s = config.image_size
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
-        ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, 1000)
+        ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, min(1000, config.llm.vocab_size))
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
         settings = policy.InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
         state = policy.act_init(batch, config, 7, settings)
@@ -174,13 +174,13 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         carried = {"state": state}
 
         def run(p, x, i, m, r):
-            action, carried["state"] = compiled(p, carried["state"], x, i, m, r)
-            return action
+            carried["action"], carried["state"] = compiled(p, carried["state"], x, i, m, r)
+            return carried["action"]
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median = statistics.median(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
-                     "median_ms": 1e3 * median,
+                     "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,

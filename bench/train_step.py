@@ -51,7 +51,7 @@ def synthetic_batch(stage: str, model, batch: int):
     """Random device arrays in the layout of cronus.PostTrainBatch / PretrainBatch."""
     s, t = model.image_size, TEXT_TOKENS
     key = jax.random.key(0)
-    ids = jax.random.randint(key, (batch, t), 0, 1000)
+    ids = jax.random.randint(key, (batch, t), 0, min(1000, model.llm.vocab_size))  # ids past the vocab read NaN
     mask = jnp.ones((batch, t), bool)
     if stage == "pretrain":
         target = jnp.zeros((batch, t), bool).at[:, -8:-1].set(True)
@@ -104,6 +104,7 @@ def main() -> None:
 
             def step(d):
                 holder["state"], metrics = compiled(holder["state"], d)
+                holder["loss"] = metrics["loss"]
                 return metrics["loss"]
 
             times = timed(step, data, warmup=2, iters=args.iters)
@@ -113,7 +114,7 @@ def main() -> None:
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
                "remat": args.remat, "scan_layers": args.scan_layers, "depth": args.depth,
-               "compile_s": compile_s, "median_s": median,
+               "compile_s": compile_s, "median_s": median, "loss": float(holder["loss"]),
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
                "peak_memory_gib": peak_memory_gib()}

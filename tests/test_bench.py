@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,10 +21,10 @@ def _reject_constant(name):
     raise ValueError(f"non-standard JSON constant {name}")
 
 
-def run_bench(script: str, *args: str) -> dict:
+def run_bench(script: str, *args: str, env: dict | None = None) -> dict:
     """Runs bench/<script> and parses its last output line as strict JSON (no NaN or Infinity)."""
     done = subprocess.run([sys.executable, str(ROOT / "bench" / script), *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=600)
+                          text=True, timeout=900, env=env)
     assert done.returncode == 0, done.stderr[-3000:]
     lines = done.stdout.strip().splitlines()
     assert len(lines) > 2, done.stdout  # the table comes before the JSON line
@@ -42,6 +44,7 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert all(_positive(r[k]) for k in ("median_ms", "steps_per_s", "flops", "xla_flops", "weight_bytes",
                                                "floor_ms_bytes", "floor_ms_flops"))
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
+        assert r["actions_finite"]  # a bench on NaNs (e.g. token ids past the vocabulary) is no measurement
         assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
     # Twice the batch is twice the arithmetic of one step; the weights read stay the same. XLA counts the
     # DDIM loop's body once, so the counted FLOPs exceed its figure.
@@ -54,12 +57,41 @@ def test_train_step_bench_reports_mfu():
     result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2")
     (row,) = result["rows"]
     assert (row["variant"], row["stage"], row["per_device_batch"]) == ("tiny", "post_train", 2)
-    assert _positive(row["median_s"]) and _positive(row["flops"])
+    assert _positive(row["median_s"]) and _positive(row["flops"]) and math.isfinite(row["loss"])
     assert row["samples_per_s"] == pytest.approx(2 / row["median_s"])
     assert 0 < row["mfu_measured_peak"] < 1
     # The MFU numerator is counted from the weights; on CPU, XLA's count of the same step (which has no
     # loops to undercount) is the independent check. Elementwise work makes XLA's a little higher.
     assert 0.85 < row["flops"] / row["xla_flops"] < 1.05
+
+
+def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(tmp_path):
+    """bench/scaling.py on 8 fake CPU devices, mesh data 2 x fsdp 4: the steps' losses and parameters equal
+    one device's with the same global batch, and a checkpoint written by the 8-device state restores
+    exactly onto one device (train state and serving params) and steps on there as on the 8."""
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=8"}
+    if "CRONUS_JAX_CACHE" in env:
+        env["JAX_COMPILATION_CACHE_DIR"] = env["CRONUS_JAX_CACHE"]
+    result = run_bench("scaling.py", "--config", "tiny", "--devices", "1,8", "--per_device_batch", "1",
+                       "--fsdp", "4", "--iters", "2", "--check_steps", "2", "--matmul_precision", "highest",
+                       "--workdir", str(tmp_path / "ckpt"), env=env)
+    assert result["device_count"] == 8
+    one, eight = result["rows"]
+    assert (one["devices"], one["mesh"], one["global_batch"]) == (1, {"data": 1, "fsdp": 1}, 1)
+    assert (eight["devices"], eight["mesh"], eight["global_batch"]) == (8, {"data": 2, "fsdp": 4}, 8)
+    for r in (one, eight):
+        assert _positive(r["median_s"]) and _positive(r["mfu_measured_peak"]) and math.isfinite(r["loss"])
+    assert one["scaling_efficiency"] == 1.0 and _positive(eight["scaling_efficiency"])
+    check = result["check"]
+    assert check["devices"] == 8 and check["global_batch"] == 8 and len(check["losses_many"]) == 2
+    np.testing.assert_allclose(check["losses_many"], check["losses_one"], rtol=1e-5)
+    assert check["losses_many"][0] != check["losses_many"][1]  # the steps did train
+    # Adam moves every weight by up to lr = 1e-3 a step whatever its gradient's size, so summation-order
+    # noise in a near-zero gradient shows as up to ~1e-5..1e-4 here; a wrong sharding moves far more.
+    assert check["params_max_abs_diff"] < 1e-4
+    assert check["restored_step"] == 2 and check["restored_devices"] == 1
+    assert check["restore_max_abs_diff"] == 0.0 and check["restore_params_max_abs_diff"] == 0.0
+    np.testing.assert_allclose(check["next_loss_restored_one"], check["next_loss_many"], rtol=1e-5)
 
 
 def test_torch_baseline_bench_runs_the_same_architecture_eagerly():

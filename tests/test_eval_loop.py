@@ -83,6 +83,8 @@ def test_loop_step_equals_the_serving_policy(bundle, settings):
     served = Policy.load(bundle, settings=settings)
     loop = policy_loop.learned_policy(Policy.load(bundle, settings=settings), _env())
     frames = _frames(3, 1)
+    cropped = not np.array_equal(served.prepare(frames[0, 0])[0], frames[0, 0])
+    assert cropped == (settings.crop_area < 1)  # so the equality below covers the loop's crop too
     out = _run(loop, frames, [[0], [1], [2]], [[0]] * 3)
     for i in range(3):
         expected = served.step(frames[i, 0], "put the carrot on the plate")

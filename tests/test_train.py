@@ -1,4 +1,5 @@
-"""The training loop: exact resume, sharded equivalence, SIGTERM, NaN guard, stage transfer, config errors."""
+"""The training loop: exact resume, SIGTERM, NaN guard, stage transfer, config errors. (Sharded equivalence
+on 8 devices and the 8 -> 1 checkpoint restore: tests/test_bench.py, through bench/scaling.py.)"""
 
 import json
 import os
@@ -121,47 +122,6 @@ def _env():
     if "CRONUS_JAX_CACHE" in env:
         env["JAX_COMPILATION_CACHE_DIR"] = env["CRONUS_JAX_CACHE"]
     return env
-
-
-SHARDED_SCRIPT = r"""
-import os, sys, json
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
-import jax, numpy as np
-jax.config.update("jax_default_matmul_precision", "highest")
-sys.path.insert(0, sys.argv[1])
-import importlib.util
-from cronus_jax.train.loop import setup, initial_state, make_source
-from cronus_jax.train.sharding import put_batch
-spec = importlib.util.spec_from_file_location("c", sys.argv[1] + "/configs/post_train.py")
-mod = importlib.util.module_from_spec(spec); spec.loader.exec_module(mod)
-out = {}
-for name, (data, fsdp, devices) in {"single": (1, 1, jax.devices()[:1]), "sharded": (2, 4, jax.devices())}.items():
-    config = mod.get_config("tiny")
-    config.data.update(source="synthetic", batch_size=8, episodes=4, episode_length=6)
-    config.train.mesh.data, config.train.mesh.fsdp = data, fsdp
-    s = setup(config, devices)
-    state = initial_state(s, config)
-    batch = put_batch(s.mesh, make_source(config, s.plan).batch(0, 8))
-    state, metrics = s.step_fn(state, batch)
-    sharded_leaves = sum(1 for x in jax.tree_util.tree_leaves(state.params) if not x.sharding.is_fully_replicated)
-    np.savez(sys.argv[2] + f"/{name}.npz", *[np.asarray(x) for x in jax.tree_util.tree_leaves(state.params)])
-    out[name] = {"loss": float(metrics["loss"]), "devices": len(devices), "sharded_leaves": sharded_leaves}
-print(json.dumps(out))
-"""
-
-
-def test_step_on_eight_devices_with_data2_fsdp4_equals_one_device(tmp_path):
-    script = tmp_path / "sharded.py"
-    script.write_text(SHARDED_SCRIPT)
-    out = subprocess.run([sys.executable, str(script), str(ROOT), str(tmp_path)], env=_env(), capture_output=True,
-                         text=True, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["sharded"]["devices"] == 8 and result["sharded"]["sharded_leaves"] > 0
-    np.testing.assert_allclose(result["sharded"]["loss"], result["single"]["loss"], rtol=1e-5)
-    single, sharded = np.load(tmp_path / "single.npz"), np.load(tmp_path / "sharded.npz")
-    for key in single.files:
-        np.testing.assert_allclose(sharded[key], single[key], atol=1e-5, rtol=1e-5, err_msg=key)
 
 
 def test_sigterm_saves_a_restorable_checkpoint(tmp_path):

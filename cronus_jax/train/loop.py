@@ -47,7 +47,8 @@ class Plan:
     dtype: Any
 
 
-def plan(config: Any) -> Plan:
+def plan(config: Any, devices=None) -> Plan:
+    """`devices`: those the mesh will span (default: all of them)."""
     if config.stage not in STAGES:
         raise ConfigError(f"stage={config.stage!r}; expected one of {STAGES}.")
     model_config = CronusConfig.from_dict(config.model)
@@ -56,7 +57,7 @@ def plan(config: Any) -> Plan:
         raise ConfigError(f"train.steps={steps} must be >= 1.")
     if config.train.precision not in PRECISIONS:
         raise ConfigError(f"train.precision={config.train.precision!r}; expected one of {tuple(PRECISIONS)}.")
-    devices, processes = jax.device_count(), jax.process_count()
+    devices, processes = jax.device_count() if devices is None else len(devices), jax.process_count()
     if batch < 1 or batch % devices:
         raise ConfigError(f"data.batch_size={batch} must be a positive multiple of the {devices} devices.")
     if config.train.attention not in ATTENTION_IMPLEMENTATIONS:
@@ -192,7 +193,7 @@ class Setup:
 
 
 def setup(config: Any, devices=None) -> Setup:
-    p = plan(config)
+    p = plan(config, devices)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
     model = cronus.CronusVLA(p.model_config, p.dtype, remat=bool(config.train.remat),
                              attention_impl=config.train.attention, scan_layers=bool(config.train.scan_layers))
