@@ -65,10 +65,14 @@ def parse_flags(argv: list[str]) -> list[str]:
               else str(e).splitlines()[0])
     except (LookupError, AttributeError) as e:
         _fail(_unknown_field(e, argv))
+    if len(remaining) > 1:  # absl would pass it to main, which takes none: it was meant as a flag's value
+        _fail(f"unexpected argument {remaining[1]!r}; every option is a --flag, its value after it or after '='.")
     from ml_collections.config_flags import config_flags
 
     for name in flags.FLAGS:
         flag = flags.FLAGS[name]
+        if flag.present and isinstance(flag.value, str) and flag.value.startswith("--"):  # `--workdir --workdir x`
+            _fail(f"--{name}={flag.value!r} is a flag, not a value; expected a value after --{name}.")
         if config_flags.is_config_flag(flag) and flag.value is not None:
             try:
                 flag.value.get  # noqa: B018 (a config file that failed to load raises on first access)

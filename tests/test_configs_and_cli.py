@@ -106,6 +106,10 @@ def test_params_tool_reports_a_bad_override_in_one_line():
      "error: --config.train.stepz: the config has no field 'stepz'; did you mean 'steps'?"),
     (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:tiny", "--config.train.steps=abc"],
      "error: --config.train.steps=abc: invalid literal for int() with base 10: 'abc'"),
+    (["train.py", "--config", "configs/post_train.py:tiny", "--workdir", "--workdir", "runs/x"],
+     "error: unexpected argument 'runs/x'; every option is a --flag, its value after it or after '='."),
+    (["train.py", "--config", "configs/post_train.py:tiny", "--workdir", "--noprogress"],
+     "error: --workdir='--noprogress' is a flag, not a value; expected a value after --workdir."),
 ])
 def test_config_file_and_override_mistakes_are_one_line(args, message):
     """ml_collections would print its loader's traceback, or defer a missing file's error to the first use."""
