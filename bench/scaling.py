@@ -157,7 +157,9 @@ def main() -> None:
     p.add_argument("--fsdp", type=int, default=8, help="fsdp axis: min(n, this); data takes the rest")
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--check_steps", type=int, default=3, help="steps of the equality check (0: no checks)")
-    p.add_argument("--check_batch", type=int, default=0, help="global batch of the checks (0: the largest mesh size)")
+    p.add_argument("--check_batch", type=int, default=0,
+                   help="global batch of the checks (0: per_device_batch rounded up to a multiple of the largest "
+                        "mesh, so the one-device side reuses the timed 1-device program)")
     p.add_argument("--matmul_precision", default="default", choices=("default", "high", "highest"))
     p.add_argument("--workdir", default=None, help="where the check's checkpoint goes (default: a temporary dir)")
     p.add_argument("--out", default=None)
@@ -190,8 +192,9 @@ def main() -> None:
     if args.check_steps > 0 and max(sizes) > 1:
         with tempfile.TemporaryDirectory() as tmp:
             workdir = Path(args.workdir or tmp)
-            check = check_equality_and_checkpoint(runs, max(sizes), args.check_batch or max(sizes), args.check_steps,
-                                                  workdir)
+            n = max(sizes)
+            check_batch = args.check_batch or -(-args.per_device_batch // n) * n
+            check = check_equality_and_checkpoint(runs, n, check_batch, args.check_steps, workdir)
         print(json.dumps(check), flush=True)
     print(f"\n{'devices':>7} {'mesh':>7} {'global':>6} {'median s':>9} {'samples/s':>10} {'MFU':>6} "
           f"{'scaling':>8} {'peak GiB/dev':>12}")
