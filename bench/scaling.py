@@ -99,7 +99,8 @@ def time_mesh(runs: Runs, n: int, per_device_batch: int, iters: int, flops_per_s
     flops = analytic_train_flops(holder["state"].params, s.plan.model_config, "post_train", global_batch)
     data_axis, fsdp_axis = mesh_shape(n, runs.fsdp)
     return {"devices": n, "mesh": {"data": data_axis, "fsdp": fsdp_axis}, "per_device_batch": per_device_batch,
-            "global_batch": global_batch, "median_s": median, "loss": float(holder["loss"]), "samples_per_s": global_batch / median,
+            "global_batch": global_batch, "median_s": median, "loss": float(holder["loss"]),
+            "samples_per_s": global_batch / median,
             "flops": flops, "mfu_measured_peak": flops / median / (n * flops_per_s),
             "peak_memory_per_device_gib": peak_memory_per_device_gib(n)}
 

@@ -59,7 +59,7 @@ def center_crop(images: jax.Array, area: float) -> jax.Array:
     s = images.shape[1]
     side = area ** 0.5
     start, stop = np.float32((1.0 - side) / 2.0), np.float32((1.0 + side) / 2.0)  # the box, as float32
-    scale = (stop - start) * np.float32(s - 1) / np.float32(s - 1)
+    scale = (stop - start) * np.float32(s - 1) / np.float32(s - 1)  # (y2 - y1)(H - 1)/(h - 1): TF's float32 order
     coords = start * np.float32(s - 1) + jnp.arange(s, dtype=jnp.float32) * scale  # crop_and_resize's samples
     low = jnp.floor(coords).astype(jnp.int32)
     high = jnp.minimum(low + 1, s - 1)
