@@ -134,9 +134,10 @@ def act_reset(state: ActState, new: jax.Array, settings: InferenceSettings) -> A
 
 
 def act_step(model: cronus.CronusVLA, params: Any, state: ActState, images: jax.Array, ids: jax.Array,
-             mask: jax.Array, rng: jax.Array, settings: InferenceSettings, **sample_kwargs
-             ) -> tuple[jax.Array, ActState]:
-    """One pure control step on frames at the model's size -> (normalised action (B, A), state).
+             mask: jax.Array, rng: jax.Array, settings: InferenceSettings, bounds: tuple | None = None,
+             **sample_kwargs) -> tuple[jax.Array, ActState]:
+    """One pure control step on frames at the model's size -> (action (B, A), state); the action is
+    unnormalised by `bounds` (`action_bounds`) where given, its gripper left in the dataset convention.
 
     Ensemble execution: every step runs the backbone on the current frame with the FIFO, samples a chunk
     (DDIM + guidance) and executes the adaptive ensemble of recent chunks. Chunk execution: `chunk_steps`
@@ -147,7 +148,14 @@ def act_step(model: cronus.CronusVLA, params: Any, state: ActState, images: jax.
     if settings.execution == "ensemble":
         chunk, fifo = cronus.policy_step(model, params, state.fifo, images, ids, mask, rng, **sample_kwargs)
         action, ensemble = act.ensemble_step(state.ensemble, chunk, settings.alpha)
-        return action, ActState(fifo, ensemble, chunk, jnp.zeros_like(state.chunk_age))
+        state = ActState(fifo, ensemble, chunk, jnp.zeros_like(state.chunk_age))
+    else:
+        action, state = _chunk_step(model, params, state, images, ids, mask, rng, settings, sample_kwargs)
+    return (action if bounds is None else act.unnormalize(action, *bounds)), state
+
+
+def _chunk_step(model, params, state: ActState, images, ids, mask, rng, settings: InferenceSettings,
+                sample_kwargs: dict) -> tuple[jax.Array, ActState]:
     replan = state.chunk_age >= settings.chunk_steps
 
     def plan(_):
@@ -214,10 +222,7 @@ class Policy:
         return text.pad_batch(ids, self.tokenizer.pad_id, length)
 
     def _pure_step(self, params, state, images, ids, mask, rng):
-        action, state = act_step(self.model, params, state, images, ids, mask, rng, self.settings)
-        if self.bounds is not None:
-            action = act.unnormalize(action, *self.bounds)
-        return action, state
+        return act_step(self.model, params, state, images, ids, mask, rng, self.settings, self.bounds)
 
     def prepare(self, images: np.ndarray) -> np.ndarray:
         """(H, W, 3) or (B, H, W, 3) uint8 RGB at any size -> (B, S, S, 3) uint8, what the model sees."""

@@ -16,7 +16,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cronus_jax import actions as act
 from cronus_jax import robustness
 from cronus_jax.model.config import ConfigError
 from cronus_jax.policy import ActState, Policy, act_init, act_reset, act_step, model_frames
@@ -123,9 +122,7 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
             frames = robustness.DisturbanceState(images, jnp.ones_like(ls.frames.has_frame))
         images = model_frames(images, config.image_size, settings.crop_area)
         ids, mask = ids_table[task], mask_table[task]
-        action, act_state = act_step(model, params, ls.act, images, ids, mask, key, settings)  # the serving step
-        if bounds is not None:  # the gripper is never normalised: it stays in the dataset convention
-            action = act.unnormalize(action, *bounds)
+        action, act_state = act_step(model, params, ls.act, images, ids, mask, key, settings, bounds)  # = serving's
         grip, gripper = gripper_command(mode, action[:, -1], ls.gripper, t == 0)
         action = jnp.concatenate([action[:, :-1], grip[:, None]], axis=-1)
         return action, LoopState(act_state, gripper, frames, task)
