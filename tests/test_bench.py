@@ -94,6 +94,21 @@ def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(
     np.testing.assert_allclose(check["next_loss_restored_one"], check["next_loss_many"], rtol=1e-5)
 
 
+def test_eval_bench_times_the_policy_in_the_loop():
+    """bench/eval.py (the GPU job `eval`) at the tiny model: disturbed, rendered rollouts with the learned
+    policy in the loop, reported as env steps/s and trials per minute of 60-step trials."""
+    result = run_bench("eval.py", "--config", "tiny", "--policies", "learned", "--batches", "2", "--steps", "2",
+                       "--repeats", "1")
+    assert result["meta"]["device"] == "cpu"
+    (row,) = result["rows"]
+    assert (row["policy"], row["variant"], row["batch"], row["steps"]) == ("learned", "tiny", 2, 2)
+    assert row["disturbance"] == "gaussian_noise@1:1" and row["image_size"] == 224
+    assert all(_positive(row[k]) for k in ("median_s", "env_steps_per_s", "physics_steps_per_s", "trials_per_min"))
+    assert row["env_steps_per_s"] == pytest.approx(2 * 2 / row["median_s"], rel=0.01)
+    # A trial is 60 control steps, so trials per minute equal env steps per second in number.
+    assert row["trials_per_min"] == pytest.approx(row["env_steps_per_s"], rel=0.01)
+
+
 def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
     result = run_bench("torch_baseline.py", "--variants", "tiny", "--batches", "1", "--modes", "eager", "--iters", "2")
     (row,) = result["rows"]
