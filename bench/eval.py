@@ -4,7 +4,7 @@ ensemble), post-processes the gripper and steps the physics; against the same ro
 expert (rendering and disturbing, but no network) as the baseline.
 
     python bench/eval.py                                       # CPU: tiny model, batches 1,4,8
-    python bench/eval.py --variant qwen05b --batches 64,256 --json out.json     # GPU, random bf16 weights
+    python bench/eval.py --variant qwen05b --batches 64,256 --out out.json     # GPU, random bf16 weights
 
 Reports env steps/s and trials/min, a trial being the suite's 60 control steps (eggplant's 120 count
 double), as eval.py's SimplerEnv-OR sweep would spend them.
@@ -59,7 +59,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--disturbance", default="gaussian_noise:1:1", help="'<type>:<ratio>' for every trial, or 'clean'")
     p.add_argument("--policies", default="expert,learned")
-    p.add_argument("--json", default=None)
+    p.add_argument("--out", "--json", dest="out", default=None, help="also write the rows to this JSON file")
     a = p.parse_args()
     image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
@@ -83,8 +83,8 @@ def main() -> None:
         print(f"{r['policy']:8} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['trials_per_min']:11.2f} "
               f"{r['first_call_s']:13.1f}")
     print(json.dumps({"meta": meta, "rows": rows}))
-    if a.json:
-        Path(a.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    if a.out:
+        Path(a.out).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
 #     bash bench/gpu_jobs.sh eval sim train_post          # results in $OUT, or ./gpu_results
 #     bash bench/gpu_jobs.sh list
 #
-# Each job writes <job>.json (the bench's --out/--json file: {out} in its command) and <job>.log, and
+# Each job writes <job>.json (the bench's --out file: {out} in its command) and <job>.log, and
 # appends "<job> rc=N seconds=S" to jobs.txt; a job that hits its limit ends with rc=124 and the next
 # one starts.
 set -u
@@ -23,8 +23,8 @@ graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 
 declare -A limit command flags
 job() { limit[$1]=$2; flags[$1]=$3; command[$1]=$4; }
-job eval        300 "" "bench/eval.py --variant qwen05b --policies learned,expert --batches 64,256 --steps 10 --repeats 2 --json {out}"
-job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --json {out}"
+job eval        300 "" "bench/eval.py --variant qwen05b --policies learned,expert --batches 64,256 --steps 10 --repeats 2 --out {out}"
+job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?

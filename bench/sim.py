@@ -2,7 +2,7 @@
 at 5 Hz), with and without rendering the 3rd-person camera, at several batch sizes.
 
     python bench/sim.py                                  # batches 1, 8, 32; 224x224 images
-    python bench/sim.py --batches 64,256,1024 --json out.json
+    python bench/sim.py --batches 64,256,1024 --out out.json
 
 One jitted program per (batch, render) runs `--steps` control steps as a lax.scan of the vmapped env
 step under the scripted expert (so contacts and grasps happen as in a real rollout). The first call
@@ -61,7 +61,7 @@ def main() -> None:
     p.add_argument("--image_size", type=int, default=224)
     p.add_argument("--no_render", action="store_true", help="state only")
     p.add_argument("--render_only", action="store_true", help="with images only")
-    p.add_argument("--json", default=None)
+    p.add_argument("--out", "--json", dest="out", default=None, help="also write the rows to this JSON file")
     a = p.parse_args()
     modes = [False] if a.no_render else [True] if a.render_only else [False, True]
     rows = []
@@ -77,8 +77,8 @@ def main() -> None:
         print(f"{str(r['render']):6} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['physics_steps_per_s']:16.1f} "
               f"{r['first_call_s']:13.1f}")
     print(json.dumps({"meta": meta, "rows": rows}))
-    if a.json:
-        with open(a.json, "w") as f:
+    if a.out:
+        with open(a.out, "w") as f:
             json.dump({"meta": meta, "rows": rows}, f, indent=1)
 
 
