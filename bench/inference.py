@@ -9,7 +9,8 @@ The last line printed is the whole result as one JSON object.
 Per variant and batch: median step latency over many timed steps after warm-up, steps/s, the step's
 matmul FLOPs counted from the weights (XLA's own count beside it), peak device memory; and per device:
 measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes / bandwidth, FLOPs /
-matmul rate) follow. Needs only jax and flax
+matmul rate) follow; and the device operations one step executes (on the GPU, kernel launches), read from
+the compiled program, with the step time per operation. Needs only jax and flax
 (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
 """
 
@@ -32,6 +33,9 @@ from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hlo_launches import executed_operations  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
 
@@ -171,6 +175,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         xla_flops = float(cost.get("flops", float("nan")))
+        operations = executed_operations(compiled.as_text())
         carried = {"state": state}
 
         def run(p, x, i, m, r):
@@ -184,6 +189,9 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
+                     # launch-bound or not: device operations (on the GPU, kernels) per step, and time per one
+                     "operations": operations["operations"], "us_per_operation": 1e6 * median / operations["operations"],
+                     "operations_by_kind": dict(list(operations["by_kind"].items())[:8]),
                      "peak_memory_gib": peak_memory_gib()})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters))
@@ -211,10 +219,12 @@ def main() -> None:
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
-    print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9}")
+    print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} "
+          f"{'operations':>10} {'us/op':>6}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
-              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9}")
+              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
+              f"{r['operations']:10d} {r['us_per_operation']:6.1f}")
     result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))

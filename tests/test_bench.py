@@ -46,11 +46,43 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
         assert r["actions_finite"]  # a bench on NaNs (e.g. token ids past the vocabulary) is no measurement
         assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
+        assert r["operations"] >= sum(r["operations_by_kind"].values()) > 0
+        assert r["us_per_operation"] == pytest.approx(1e3 * r["median_ms"] / r["operations"])
     # Twice the batch is twice the arithmetic of one step; the weights read stay the same. XLA counts the
     # DDIM loop's body once, so the counted FLOPs exceed its figure.
     assert all(r["flops"] > r["xla_flops"] for r in rows)
     assert rows[1]["flops"] == pytest.approx(2 * rows[0]["flops"], rel=0.05)
     assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
+
+
+def test_executed_operations_count_loop_bodies_per_iteration():
+    """bench/hlo_launches.py on programs whose executed-operation counts follow from their structure: a
+    loop's body runs once per iteration and its condition once more, nested loops multiply, and a
+    conditional counts its larger branch."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import jax
+    import jax.numpy as jnp
+    from hlo_launches import executed_operations
+
+    x = jnp.ones((8, 8))
+    step = lambda i, x: jnp.tanh(x @ x) + jnp.sin(x)  # noqa: E731
+
+    def count(fn, *args):
+        return executed_operations(jax.jit(fn).lower(*args).compile().as_text())
+
+    three, seven = (count(lambda x, n=n: jax.lax.fori_loop(0, n, step, x), x) for n in (3, 7))
+    straight = count(lambda x: step(0, x), x)["operations"]
+    assert three["unknown_trip_counts"] == seven["unknown_trip_counts"] == 0
+    per_iteration = (seven["operations"] - three["operations"]) / 4
+    assert per_iteration == int(per_iteration) and per_iteration >= straight  # body (+ counter) and condition
+    assert three["operations"] - 3 * per_iteration < per_iteration  # the rest runs once
+    nested = count(lambda x: jax.lax.fori_loop(0, 4, lambda i, x: jax.lax.fori_loop(0, 5, step, x), x), x)
+    assert nested["operations"] >= 20 * straight
+    big, small = (lambda x: jnp.tanh(x @ x) @ x + 1), (lambda x: x * 2)
+    branched = count(lambda x, p: jax.lax.cond(p, big, small, x), x, True)["operations"]
+    assert branched >= count(big, x)["operations"] > count(small, x)["operations"]
+    with pytest.raises(ValueError, match="no ENTRY computation"):
+        executed_operations("HloModule empty")
 
 
 def test_train_step_bench_reports_mfu():
