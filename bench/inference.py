@@ -183,10 +183,10 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
             return carried["action"]
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
-        median = statistics.median(times)
+        median, ordered = statistics.median(times), sorted(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
-                     "p10_ms": 1e3 * sorted(times)[len(times) // 10], "p90_ms": 1e3 * sorted(times)[-len(times) // 10 - 1],
+                     "p10_ms": 1e3 * ordered[len(times) // 10], "p90_ms": 1e3 * ordered[len(times) - 1 - len(times) // 10],
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
                      # launch-bound or not: device operations (on the GPU, kernels) per step, and time per one

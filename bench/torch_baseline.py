@@ -259,7 +259,7 @@ def timed(fn, sync, warmup: int, iters: int) -> tuple[list[float], float]:
 def summary(times: list[float]) -> dict:
     s = sorted(times)  # the same p10/p90 indices as bench/inference.py
     return {"median_ms": 1e3 * statistics.median(times), "p10_ms": 1e3 * s[len(s) // 10],
-            "p90_ms": 1e3 * s[-len(s) // 10 - 1]}
+            "p90_ms": 1e3 * s[len(s) - 1 - len(s) // 10]}
 
 
 def peak_gib(device) -> float | None:
@@ -414,7 +414,7 @@ def bench_train(variant: str, args, device, matmul_rate: float) -> list[dict]:
                 else:
                     flops, source = analytic_flops(model, batch), "analytic"
                 s = sorted(times)
-                row = {**base, "median_s": median, "p10_s": s[len(s) // 10], "p90_s": s[-len(s) // 10 - 1],
+                row = {**base, "median_s": median, "p10_s": s[len(s) // 10], "p90_s": s[len(s) - 1 - len(s) // 10],
                        "samples_per_s": batch / median, "first_step_s": first, "flops": flops, "flops_source": source,
                        "mfu_measured_peak": flops / median / matmul_rate, "peak_memory_gib": peak_gib(device)}
             except Exception as e:  # out of memory marks the largest batch that fits
