@@ -70,6 +70,13 @@ def _attribute(rest: str, name: str) -> str | None:
     return match.group(1) if match else None
 
 
+def _branches(rest: str) -> list[str]:
+    """A conditional's branch computations: `branch_computations={%a, %b}` or true/false_computation."""
+    if "branch_computations=" in rest:
+        return re.findall(r"%([\w.\-]+)", rest.split("branch_computations=", 1)[1].split("}", 1)[0])
+    return [b for b in (_attribute(rest, "true_computation"), _attribute(rest, "false_computation")) if b]
+
+
 def _kind(opcode: str, rest: str) -> str:
     """A label for the breakdown: the custom call's target, or the fusion's kind where XLA names one."""
     if opcode == "custom-call":
@@ -98,11 +105,7 @@ def executed_operations(hlo_text: str) -> dict:
                 visit(_attribute(rest, "body"), times * n)
                 visit(_attribute(rest, "condition"), times * (n + 1))
             elif opcode == "conditional":
-                branches = re.findall(r"%([\w.\-]+)", rest.split("branch_computations=", 1)[-1].split("}", 1)[0]) \
-                    if "branch_computations=" in rest else \
-                    [_attribute(rest, "true_computation"), _attribute(rest, "false_computation")]
-                largest = max((b for b in branches if b), key=lambda b: count_once(b))
-                visit(largest, times)
+                visit(max(_branches(rest), key=count_once), times)
             elif opcode == "call":
                 visit(_attribute(rest, "to_apply"), times)
             elif opcode not in BOOKKEEPING:
