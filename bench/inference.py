@@ -36,6 +36,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
+from spread import spread  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
 
@@ -183,10 +184,10 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
             return carried["action"]
 
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
-        median, ordered = statistics.median(times), sorted(times)
+        median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
-                     "p10_ms": 1e3 * ordered[len(times) // 10], "p90_ms": 1e3 * ordered[len(times) - 1 - len(times) // 10],
+                     "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
                      # launch-bound or not: device operations (on the GPU, kernels) per step, and time per one

@@ -41,6 +41,9 @@ from cronus_jax.model.config import CronusConfig, LLMConfig, ViTConfig  # noqa: 
 from cronus_jax.model.diffusion import beta_schedule, respaced_timesteps  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from spread import spread  # noqa: E402
+
 PROMPT_TOKENS = 32  # bench/inference.py's prompt length
 TRAIN_PROMPT_TOKENS = 64  # bench/train_step.py's synthetic batch
 ENSEMBLE_HORIZON = 7  # bench/inference.py's ensemble_init(batch, 7, ...)
@@ -257,9 +260,8 @@ def timed(fn, sync, warmup: int, iters: int) -> tuple[list[float], float]:
 
 
 def summary(times: list[float]) -> dict:
-    s = sorted(times)  # the same p10/p90 indices as bench/inference.py
-    return {"median_ms": 1e3 * statistics.median(times), "p10_ms": 1e3 * s[len(s) // 10],
-            "p90_ms": 1e3 * s[len(s) - 1 - len(s) // 10]}
+    median, p10, p90 = spread(times, 1e3)
+    return {"median_ms": median, "p10_ms": p10, "p90_ms": p90}
 
 
 def peak_gib(device) -> float | None:
@@ -408,13 +410,12 @@ def bench_train(variant: str, args, device, matmul_rate: float) -> list[dict]:
 
                 reset_peak(device)
                 times, first = timed(step, sync_fn(device), warmup=2, iters=args.iters)
-                median = statistics.median(times)
+                median, p10, p90 = spread(times)
                 if batch in jax_flops:
                     flops, source = jax_flops[batch], "jax"
                 else:
                     flops, source = analytic_flops(model, batch), "analytic"
-                s = sorted(times)
-                row = {**base, "median_s": median, "p10_s": s[len(s) // 10], "p90_s": s[len(s) - 1 - len(s) // 10],
+                row = {**base, "median_s": median, "p10_s": p10, "p90_s": p90,
                        "samples_per_s": batch / median, "first_step_s": first, "flops": flops, "flops_source": source,
                        "mfu_measured_peak": flops / median / matmul_rate, "peak_memory_gib": peak_gib(device)}
             except Exception as e:  # out of memory marks the largest batch that fits

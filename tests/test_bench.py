@@ -55,6 +55,16 @@ def test_inference_bench_reports_latency_floors_and_flops():
     assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
 
 
+def test_spread_gives_nearest_rank_percentiles_for_any_number_of_timings():
+    """bench/spread.py, the p10/p90 of every bench: one timing is its own spread; of 20 shuffled timings
+    the 10th and 90th percentiles are the 3rd and 18th smallest (nearest rank, the same index each side)."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from spread import spread
+    assert spread([0.5], 1e3) == (500.0, 500.0, 500.0)
+    times = list(np.random.default_rng(0).permutation(np.arange(1.0, 21.0)))
+    assert spread(times) == (10.5, 3.0, 18.0)
+
+
 def test_executed_operations_count_loop_bodies_per_iteration():
     """bench/hlo_launches.py on programs whose executed-operation counts follow from their structure: a
     loop's body runs once per iteration and its condition once more, nested loops multiply, and a
