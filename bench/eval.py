@@ -14,17 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import random_params  # noqa: E402
-from sim import time_rollout  # noqa: E402
+from sim import finish, time_rollout  # noqa: E402
 
 TRIAL_STEPS = 60
 
@@ -76,15 +74,11 @@ def main() -> None:
             row["trials_per_min"] = round(60 * row["env_steps_per_s"] / TRIAL_STEPS, 2)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    meta = {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(), "jax": jax.__version__,
-            "python": platform.python_version()}
     print(f"\n{'policy':8} {'batch':>6} {'env steps/s':>12} {'trials/min':>11} {'first call s':>13}")
     for r in rows:
         print(f"{r['policy']:8} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['trials_per_min']:11.2f} "
               f"{r['first_call_s']:13.1f}")
-    print(json.dumps({"meta": meta, "rows": rows}))
-    if a.out:
-        Path(a.out).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
+    finish(rows, a.out)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,16 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
             "physics_steps_per_s": round(batch * steps * env.task.robot.substeps / median, 1)}
 
 
+def finish(rows: list[dict], out: str | None) -> None:
+    """Prints the whole result as the last line, and writes it to `out` when given."""
+    result = {"meta": {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
+                       "jax": jax.__version__, "python": platform.python_version()}, "rows": rows}
+    print(json.dumps(result))
+    if out:
+        with open(out, "w") as f:
+            json.dump(result, f, indent=1)
+
+
 def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int) -> dict:
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
@@ -70,16 +80,11 @@ def main() -> None:
             row = measure(b, render_images, a.steps, a.repeats, a.image_size)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    meta = {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(), "jax": jax.__version__,
-            "python": platform.python_version()}
     print(f"\n{'render':6} {'batch':>6} {'env steps/s':>12} {'physics steps/s':>16} {'first call s':>13}")
     for r in rows:
         print(f"{str(r['render']):6} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['physics_steps_per_s']:16.1f} "
               f"{r['first_call_s']:13.1f}")
-    print(json.dumps({"meta": meta, "rows": rows}))
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=1)
+    finish(rows, a.out)
 
 
 if __name__ == "__main__":
