@@ -71,7 +71,7 @@ def main() -> None:
             extra = {"disturbance": robustness.trial_configs(trials)}
             row = {"policy": name, "variant": a.variant if name == "learned" else None, "disturbance": setting.name,
                    "image_size": image_size, **time_rollout(env, policy, b, a.steps, a.repeats, extra)}
-            row["trials_per_min"] = round(60 * row["env_steps_per_s"] / TRIAL_STEPS, 2)
+            row["trials_per_min"] = 60 * row["env_steps_per_s"] / TRIAL_STEPS
             rows.append(row)
             print(json.dumps(row), flush=True)
     print(f"\n{'policy':8} {'batch':>6} {'env steps/s':>12} {'trials/min':>11} {'first call s':>13}")

@@ -38,9 +38,10 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
         jax.block_until_ready(run(trials, jnp.int32(r + 1)))
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
-    return {"batch": batch, "steps": steps, "first_call_s": round(compile_s, 2), "median_s": round(median, 4),
-            "env_steps_per_s": round(batch * steps / median, 1),
-            "physics_steps_per_s": round(batch * steps * env.task.robot.substeps / median, 1)}
+    # Unrounded: at a few steps per second, rounding to a tenth would change the rate by percents.
+    return {"batch": batch, "steps": steps, "first_call_s": compile_s, "median_s": median,
+            "env_steps_per_s": batch * steps / median,
+            "physics_steps_per_s": batch * steps * env.task.robot.substeps / median}
 
 
 def finish(rows: list[dict], out: str | None) -> None:

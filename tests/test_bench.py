@@ -146,9 +146,9 @@ def test_eval_bench_times_the_policy_in_the_loop():
     assert (row["policy"], row["variant"], row["batch"], row["steps"]) == ("learned", "tiny", 2, 2)
     assert row["disturbance"] == "gaussian_noise@1:1" and row["image_size"] == 224
     assert all(_positive(row[k]) for k in ("median_s", "env_steps_per_s", "physics_steps_per_s", "trials_per_min"))
-    assert row["env_steps_per_s"] == pytest.approx(2 * 2 / row["median_s"], rel=0.01)
+    assert row["env_steps_per_s"] == pytest.approx(2 * 2 / row["median_s"])
     # A trial is 60 control steps, so trials per minute equal env steps per second in number.
-    assert row["trials_per_min"] == pytest.approx(row["env_steps_per_s"], rel=0.01)
+    assert row["trials_per_min"] == pytest.approx(row["env_steps_per_s"])
 
 
 def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
