@@ -1,7 +1,8 @@
 """Policy-in-the-loop throughput: batched Bridge rollouts where every control step renders the camera,
 applies a SimplerEnv-OR disturbance, runs the policy step (backbone + FIFO, DDIM 10 + guidance,
 ensemble), post-processes the gripper and steps the physics; against the same rollout with the scripted
-expert (rendering and disturbing, but no network) as the baseline.
+expert as the baseline, which renders and disturbs the same frames and reads them (`sim.reading_frames`)
+but runs no network.
 
     python bench/eval.py                                       # CPU: tiny model, batches 1,4,8
     python bench/eval.py --variant qwen05b --batches 64,256 --out out.json     # GPU, random bf16 weights
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import random_params  # noqa: E402
-from sim import finish, time_rollout  # noqa: E402
+from sim import finish, reading_frames, time_rollout  # noqa: E402
 
 TRIAL_STEPS = 60
 
@@ -62,7 +63,8 @@ def main() -> None:
     image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
     setting = robustness.parse_settings(a.disturbance)[0]
-    policies = {"expert": lambda: rollout.expert_policy(env), "learned": lambda: learned(env, a.variant)}
+    policies = {"expert": lambda: reading_frames(rollout.expert_policy(env), env, disturb=True),
+                "learned": lambda: learned(env, a.variant)}
     rows = []
     for name in a.policies.split(","):
         policy = policies[name]()

@@ -4,9 +4,11 @@ at 5 Hz), with and without rendering the 3rd-person camera, at several batch siz
     python bench/sim.py                                  # batches 1, 8, 32; 224x224 images
     python bench/sim.py --batches 64,256,1024 --out out.json
 
-One jitted program per (batch, render) runs `--steps` control steps as a lax.scan of the vmapped env
-step under the scripted expert (so contacts and grasps happen as in a real rollout). The first call
-compiles; the median of `--repeats` timed calls after it is reported.
+One jitted program per (batch, render) runs `--steps` control steps (`rollout.make_rollout`'s loop of the
+vmapped env step) under the scripted expert, so contacts and grasps happen as in a real rollout. With
+rendering, every frame is also read back (`reading_frames`): the expert itself never looks at the images,
+and XLA drops work whose result nobody reads. The first call compiles; the median of `--repeats` timed
+calls after it is reported.
 """
 
 from __future__ import annotations
@@ -21,11 +23,40 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict | None = None) -> dict:
-    """First-call (compile) time and median time of `steps` control steps of `batch` trials."""
+def reading_frames(policy, env, disturb: bool = False):
+    """`policy` acting as it does, plus every step's camera frames read: each trial's mean pixel over its
+    cameras, recorded as `frame_mean` (B,) so the rendering stays in the compiled program. With `disturb`,
+    the frames are first disturbed by the trials' `"disturbance"` as `policy_loop.learned_policy` does."""
+    from cronus_jax import robustness
+    from cronus_jax.sim.rollout import BatchPolicy
+
+    frame_shape = (env.image_size, env.image_size, 3)
+
+    def init(batch: int):
+        return policy.init(batch), robustness.init_state(frame_shape, batch), jnp.zeros((batch,), jnp.float32)
+
+    def step(params, ps, state, key):
+        inner, frames, _ = ps
+        actions, inner = policy.step(params, inner, state, key)
+        mean = 0.0
+        for camera in env.task.cameras:
+            images = state.obs[camera]
+            if disturb:
+                images, frames = jax.vmap(robustness.disturb)(images, state.pipeline_state.trial["disturbance"],
+                                                              frames, state.pipeline_state.step)
+            mean = mean + jnp.mean(images, axis=(1, 2, 3), dtype=jnp.float32) / len(env.task.cameras)
+        return actions, (inner, frames, mean)
+
+    return BatchPolicy(init=init, step=step, record=lambda ps: {"frame_mean": ps[2]}, params=policy.params)
+
+
+def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict | None = None,
+                 record: tuple[str, ...] = ()) -> dict:
+    """First-call (compile) time and median time of `steps` control steps of `batch` trials, recording
+    `record` (see `rollout.make_rollout`)."""
     from cronus_jax.sim import rollout
 
-    run = rollout.make_rollout(env, policy, steps)
+    run = rollout.make_rollout(env, policy, steps, record)
     ids = np.arange(batch) % env.num_trials
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
     trials.update(extra or {})
@@ -60,7 +91,11 @@ def measure(batch: int, render_images: bool, steps: int, repeats: int, image_siz
     from cronus_jax.sim.tasks import make_task
 
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=render_images, image_size=image_size)
-    row = time_rollout(env, rollout.expert_policy(env), batch, steps, repeats)
+    if render_images:
+        row = time_rollout(env, reading_frames(rollout.expert_policy(env), env), batch, steps, repeats,
+                           record=("frame_mean",))
+    else:
+        row = time_rollout(env, rollout.expert_policy(env), batch, steps, repeats)
     return {"render": render_images, "image_size": image_size if render_images else None, **row}
 
 
