@@ -23,6 +23,10 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
     bf16/fp16: cuDNN's fused flash-attention kernel). `jax.nn.dot_product_attention` itself defaults to
     XLA's, so the fused kernel is only used when asked for.
     """
+    if implementation == "cudnn" and mask is not None:
+        # cuDNN takes the mask as a bias spanning both sequence axes; a key-padding mask (B, 1, 1, S) was
+        # refused ("Bias must have same seq length as QKV", H100, jax 0.11.2).
+        mask = jnp.broadcast_to(mask, mask.shape[:-2] + (q.shape[1], k.shape[1]))
     return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, implementation=implementation)
 
 
