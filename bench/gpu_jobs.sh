@@ -28,8 +28,10 @@ job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 -
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
-job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --out {out}"
-job train_pre_scan 300 "" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --scan-layers --out {out}"
+# (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
+job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
+job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --out {out}"
+job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --out {out}"
 job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
 job inf_base    90  "" "bench/inference.py --variants qwen05b --batches 1 --parts --out {out}"
 job inf_graphs  90  "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --parts --out {out}"
