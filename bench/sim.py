@@ -26,7 +26,8 @@ import numpy as np
 def reading_frames(policy, env, disturb: bool = False):
     """`policy` acting as it does, plus every step's camera frames read: each trial's mean pixel over its
     cameras, recorded as `frame_mean` (B,) so the rendering stays in the compiled program. With `disturb`,
-    the frames are first disturbed by the trials' `"disturbance"` as `policy_loop.learned_policy` does."""
+    the first camera's frames (the ones a learned policy sees) are first disturbed by the trials'
+    `"disturbance"`, as `policy_loop.learned_policy` does."""
     from cronus_jax import robustness
     from cronus_jax.sim.rollout import BatchPolicy
 
@@ -39,9 +40,9 @@ def reading_frames(policy, env, disturb: bool = False):
         inner, frames, _ = ps
         actions, inner = policy.step(params, inner, state, key)
         mean = 0.0
-        for camera in env.task.cameras:
+        for i, camera in enumerate(env.task.cameras):
             images = state.obs[camera]
-            if disturb:
+            if disturb and i == 0:
                 images, frames = jax.vmap(robustness.disturb)(images, state.pipeline_state.trial["disturbance"],
                                                               frames, state.pipeline_state.step)
             mean = mean + jnp.mean(images, axis=(1, 2, 3), dtype=jnp.float32) / len(env.task.cameras)

@@ -137,28 +137,37 @@ def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(
 
 
 def test_sim_bench_reads_every_rendered_frame():
-    """bench/sim.py's rendered rows time the rendering only if something reads the frames: XLA drops work
-    whose result nobody uses, and the scripted expert never looks at its images (before `reading_frames`
-    the compiled rollout held no image-sized array). The per-trial frame mean it records is the mean of
-    the frames the env renders."""
+    """bench/sim.py's rendered rows and bench/eval.py's expert baseline time the rendering only if
+    something reads the frames: XLA drops work whose result nobody uses, and the scripted expert never
+    looks at its images (before `reading_frames` the compiled rollout held no image-sized array). The
+    per-trial frame mean it records is the mean of the rendered frames after the trial's disturbance."""
     sys.path.insert(0, str(ROOT / "bench"))
     import jax
     import jax.numpy as jnp
     from sim import reading_frames
 
+    from cronus_jax import robustness
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import make_task
 
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=24)
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[[0, 77]]), env.task.trials)
-    run = rollout.make_rollout(env, reading_frames(rollout.expert_policy(env), env), 2, record=("frame_mean",))
+    setting = robustness.parse_settings("gaussian_noise:1:0")[0]  # constant: step 0 is disturbed too
+    trials["disturbance"] = robustness.trial_configs([robustness.Trial("carrot_on_plate", setting, e) for e in (0, 1)])
+    policy = reading_frames(rollout.expert_policy(env), env, disturb=True)
+    run = rollout.make_rollout(env, policy, 2, record=("frame_mean",))
     program = jax.jit(lambda t: run(t, 0)["frame_mean"]).lower(trials).compile()
     assert re.search(r"\[2,24,24,3\]", program.as_text()), "the compiled rollout renders no frame"
     means = np.asarray(program(trials))
     assert means.shape == (2, 2) and np.all(means > 0)
-    first = jax.jit(jax.vmap(env.reset))(rollout.trial_keys(0, trials["trial_id"]), trials).obs
-    expected = np.mean([np.asarray(first[c], np.float64).mean(axis=(1, 2, 3)) for c in env.task.cameras], axis=0)
+
+    (camera,) = env.task.cameras
+    clean = jax.jit(jax.vmap(env.reset))(rollout.trial_keys(0, trials["trial_id"]), trials).obs[camera]
+    disturbed, _ = jax.vmap(robustness.disturb)(clean, trials["disturbance"], robustness.init_state((24, 24, 3), 2),
+                                                jnp.zeros((2,), jnp.int32))
+    expected = np.asarray(disturbed, np.float64).mean(axis=(1, 2, 3))
+    assert not np.allclose(expected, np.asarray(clean, np.float64).mean(axis=(1, 2, 3)))  # the noise shows
     np.testing.assert_allclose(means[:, 0], expected, rtol=1e-5)
 
 
