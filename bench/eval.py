@@ -23,7 +23,7 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import random_params  # noqa: E402
-from sim import finish, reading_frames, time_rollout  # noqa: E402
+from sim import finish, reading_expert, time_rollout  # noqa: E402
 
 TRIAL_STEPS = 60
 
@@ -47,7 +47,6 @@ def main() -> None:
     from cronus_jax import robustness
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.presets import model_preset
-    from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import make_task
 
@@ -63,16 +62,17 @@ def main() -> None:
     image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
     setting = robustness.parse_settings(a.disturbance)[0]
-    policies = {"expert": lambda: reading_frames(rollout.expert_policy(env), env, disturb=True),
-                "learned": lambda: learned(env, a.variant)}
+    # (policy, what to record); the network itself reads the frames it is given.
+    policies = {"expert": lambda: reading_expert(env, disturb=True), "learned": lambda: (learned(env, a.variant), ())}
     rows = []
     for name in a.policies.split(","):
-        policy = policies[name]()
+        policy, record = policies[name]()
         for b in (int(x) for x in a.batches.split(",")):
             trials = [robustness.Trial("carrot_on_plate", setting, e) for e in range(b)]
             extra = {"disturbance": robustness.trial_configs(trials)}
             row = {"policy": name, "variant": a.variant if name == "learned" else None, "disturbance": setting.name,
-                   "image_size": image_size, **time_rollout(env, policy, b, a.steps, a.repeats, extra)}
+                   "image_size": image_size,
+                   **time_rollout(env, policy, b, a.steps, a.repeats, extra, record)}
             row["trials_per_min"] = 60 * row["env_steps_per_s"] / TRIAL_STEPS
             rows.append(row)
             print(json.dumps(row), flush=True)

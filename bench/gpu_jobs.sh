@@ -23,8 +23,11 @@ graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 
 declare -A limit command flags
 job() { limit[$1]=$2; flags[$1]=$3; command[$1]=$4; }
-job eval        300 "" "bench/eval.py --variant qwen05b --policies learned,expert --batches 64,256 --steps 10 --repeats 2 --out {out}"
-job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
+job eval        300 "" "bench/eval.py --variant qwen05b --policies learned --batches 64,256 --steps 10 --repeats 2 --out {out}"
+# The policy-free baseline of `eval`: every frame rendered at 224 px, disturbed and read.
+job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --steps 10 --repeats 2 --out {out}"
+job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --no_render --out {out}"
+job sim_render  300 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?

@@ -8,9 +8,10 @@ The last line printed is the whole result as one JSON object.
 
 Per variant and batch: median step latency over many timed steps after warm-up, steps/s, the step's
 matmul FLOPs counted from the weights (XLA's own count beside it), peak device memory; and per device:
-measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes / bandwidth, FLOPs /
-matmul rate) follow; and the device operations one step executes (on the GPU, kernel launches), read from
-the compiled program, with the step time per operation. Needs only jax and flax
+measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes read / bandwidth,
+FLOPs / matmul rate) follow (the DiT's weights are read once per DDIM step); and the device operations one
+step executes (on the GPU, kernel launches), read from the compiled program, with the step time per
+operation. Needs only jax and flax
 (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
 """
 
@@ -109,6 +110,15 @@ def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
     return sum(leaf.size * dtype_bytes for _, _, leaf in used_weights(params, config))
 
 
+def streamed_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
+    """Weight bytes one control step reads from device memory: the backbone's once, the DiT's once per DDIM
+    step. qwen05b's DiT-B is 226 MB in bf16, far more than an H100's 50 MB L2, so no step finds it cached;
+    the modulator's output is step-invariant and computed once."""
+    steps = config.diffusion.sample_steps
+    return sum(leaf.size * dtype_bytes * (steps if component == "dit" else 1)
+               for component, _, leaf in used_weights(params, config))
+
+
 def forward_flops(params, config: CronusConfig, text_tokens: int) -> tuple[float, float]:
     """Forward FLOPs of one frame through the backbone (both encoders to their feature block, projector,
     LLM over patches + text) and of one DiT evaluation for one row (chunk + condition token; the small
@@ -159,6 +169,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     params = jax.block_until_ready(random_params(model, jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(params, config, 2)
+    streamed_bytes = streamed_weight_bytes(params, config, 2)
     rows = []
     for batch in batches:
         s = config.image_size
@@ -190,6 +201,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
+                     "streamed_weight_bytes": streamed_bytes,
                      # launch-bound or not: device operations (on the GPU, kernels) per step, and time per one
                      "operations": operations["operations"], "us_per_operation": 1e6 * median / operations["operations"],
                      "operations_by_kind": dict(list(operations["by_kind"].items())[:8]),
@@ -218,7 +230,7 @@ def main() -> None:
     for variant in args.variants:
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention)
     for r in rows:
-        r["floor_ms_bytes"] = 1e3 * r["weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
+        r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
     print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} "
           f"{'operations':>10} {'us/op':>6}")

@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
+import sys
 import time
 
 import jax
@@ -51,18 +53,39 @@ def reading_frames(policy, env, disturb: bool = False):
     return BatchPolicy(init=init, step=step, record=lambda ps: {"frame_mean": ps[2]}, params=policy.params)
 
 
+def reading_expert(env, disturb: bool = False):
+    """The rendered baseline of both benches: the scripted expert reading every frame (`reading_frames`),
+    and the names to record so that its reads, and with them the rendering, stay in the compiled program."""
+    from cronus_jax.sim import rollout
+
+    return reading_frames(rollout.expert_policy(env), env, disturb), ("frame_mean",)
+
+
+def frames_kept(hlo_text: str, batch: int, image_size: int) -> bool:
+    """Whether the compiled rollout holds the batch's frames, as (B, S, S, 3) or (B, S*S, 3). A policy that
+    never reads its images (the scripted expert without `reading_frames`, or with its reads unrecorded)
+    lets XLA drop the rendering, and the row then times physics only."""
+    s = image_size
+    return bool(re.search(rf"\[{batch},({s},{s}|{s * s}),3\]", hlo_text))
+
+
 def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict | None = None,
                  record: tuple[str, ...] = ()) -> dict:
     """First-call (compile) time and median time of `steps` control steps of `batch` trials, recording
     `record` (see `rollout.make_rollout`)."""
     from cronus_jax.sim import rollout
 
-    run = rollout.make_rollout(env, policy, steps, record)
     ids = np.arange(batch) % env.num_trials
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
     trials.update(extra or {})
     start = time.perf_counter()
-    jax.block_until_ready(run(trials, jnp.int32(0)))
+    hlo, run = rollout.make_rollout(env, policy, steps, record).compile_for(trials)
+    kept = frames_kept(hlo, batch, env.image_size) if env.render_images else None
+    if kept is False:
+        print(f"# warning: the compiled rollout of {batch} trials holds no frame: XLA dropped the rendering, "
+              "so this row times physics only (wrap the policy in reading_frames and record 'frame_mean').",
+              file=sys.stderr, flush=True)
+    jax.block_until_ready(run(trials, 0))
     compile_s = time.perf_counter() - start
     times = []
     for r in range(repeats):
@@ -71,7 +94,7 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
     # Unrounded: at a few steps per second, rounding to a tenth would change the rate by percents.
-    return {"batch": batch, "steps": steps, "first_call_s": compile_s, "median_s": median,
+    return {"batch": batch, "steps": steps, "frames_kept": kept, "first_call_s": compile_s, "median_s": median,
             "env_steps_per_s": batch * steps / median,
             "physics_steps_per_s": batch * steps * env.task.robot.substeps / median}
 
@@ -92,11 +115,8 @@ def measure(batch: int, render_images: bool, steps: int, repeats: int, image_siz
     from cronus_jax.sim.tasks import make_task
 
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=render_images, image_size=image_size)
-    if render_images:
-        row = time_rollout(env, reading_frames(rollout.expert_policy(env), env), batch, steps, repeats,
-                           record=("frame_mean",))
-    else:
-        row = time_rollout(env, rollout.expert_policy(env), batch, steps, repeats)
+    policy, record = reading_expert(env) if render_images else (rollout.expert_policy(env), ())
+    row = time_rollout(env, policy, batch, steps, repeats, record=record)
     return {"render": render_images, "image_size": image_size if render_images else None, **row}
 
 

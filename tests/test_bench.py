@@ -53,6 +53,11 @@ def test_inference_bench_reports_latency_floors_and_flops():
     assert all(r["flops"] > r["xla_flops"] for r in rows)
     assert rows[1]["flops"] == pytest.approx(2 * rows[0]["flops"], rel=0.05)
     assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
+    # The bytes floor counts the DiT's weights once per DDIM step, the backbone's once.
+    for r in rows:
+        assert r["streamed_weight_bytes"] > r["weight_bytes"]
+        assert r["floor_ms_bytes"] == pytest.approx(1e3 * r["streamed_weight_bytes"]
+                                                    / result["ceilings"]["bandwidth_bytes_per_s"])
 
 
 def test_spread_gives_nearest_rank_percentiles_for_any_number_of_timings():
@@ -144,7 +149,7 @@ def test_sim_bench_reads_every_rendered_frame():
     sys.path.insert(0, str(ROOT / "bench"))
     import jax
     import jax.numpy as jnp
-    from sim import reading_frames
+    from sim import frames_kept, reading_expert
 
     from cronus_jax import robustness
     from cronus_jax.sim import rollout
@@ -155,11 +160,10 @@ def test_sim_bench_reads_every_rendered_frame():
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[[0, 77]]), env.task.trials)
     setting = robustness.parse_settings("gaussian_noise:1:0")[0]  # constant: step 0 is disturbed too
     trials["disturbance"] = robustness.trial_configs([robustness.Trial("carrot_on_plate", setting, e) for e in (0, 1)])
-    policy = reading_frames(rollout.expert_policy(env), env, disturb=True)
-    run = rollout.make_rollout(env, policy, 2, record=("frame_mean",))
-    program = jax.jit(lambda t: run(t, 0)["frame_mean"]).lower(trials).compile()
-    assert re.search(r"\[2,24,24,3\]", program.as_text()), "the compiled rollout renders no frame"
-    means = np.asarray(program(trials))
+    policy, record = reading_expert(env, disturb=True)
+    hlo, run = rollout.make_rollout(env, policy, 2, record).compile_for(trials)
+    assert frames_kept(hlo, 2, 24), "the compiled rollout renders no frame"
+    means = np.asarray(run(trials, 0)["frame_mean"])
     assert means.shape == (2, 2) and np.all(means > 0)
 
     (camera,) = env.task.cameras
@@ -182,6 +186,7 @@ def test_eval_bench_times_the_policy_in_the_loop():
     assert row["disturbance"] == "gaussian_noise@1:1" and row["image_size"] == 224
     assert all(_positive(row[k]) for k in ("median_s", "env_steps_per_s", "physics_steps_per_s", "trials_per_min"))
     assert row["env_steps_per_s"] == pytest.approx(2 * 2 / row["median_s"])
+    assert row["frames_kept"] is True  # the compiled rollout holds the rendered frames
     # A trial is 60 control steps, so trials per minute equal env steps per second in number.
     assert row["trials_per_min"] == pytest.approx(row["env_steps_per_s"])
 

@@ -113,10 +113,20 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 
     compiled = jax.jit(run)
 
-    def call(trials: dict, seed: jax.Array, rows: np.ndarray | None = None) -> dict:
-        rows = np.arange(np.shape(trials["trial_id"])[0]) if rows is None else rows
-        return compiled(trials, seed, jnp.asarray(rows, jnp.int32), policy.params)
+    def all_rows(trials: dict, rows: np.ndarray | None) -> jax.Array:
+        return jnp.asarray(np.arange(np.shape(trials["trial_id"])[0]) if rows is None else rows, jnp.int32)
 
+    def call(trials: dict, seed: jax.Array, rows: np.ndarray | None = None) -> dict:
+        return compiled(trials, seed, all_rows(trials, rows), policy.params)
+
+    def compile_for(trials: dict, rows: np.ndarray | None = None):
+        """Ahead of time, for trials of these shapes: (the optimised HLO text, ``run(trials, seed)`` on that
+        same executable), so a caller can inspect what XLA kept without compiling twice."""
+        rows = all_rows(trials, rows)
+        executable = compiled.lower(trials, jnp.int32(0), rows, policy.params).compile()
+        return executable.as_text(), lambda t, seed: executable(t, jnp.asarray(seed, jnp.int32), rows, policy.params)
+
+    call.compile_for = compile_for
     return call
 
 
