@@ -94,13 +94,14 @@ def random_params(model: cronus.CronusVLA, dtype=None) -> dict:
 
 def used_weights(params, config: CronusConfig):
     """(component, name, leaf) for every weight one control step reads: all but the LM head (no logits at
-    inference), SigLIP's pooling head, and each encoder's last block and final norm (the feature is the
-    second-to-last block's). Components: dino, siglip, projector, llm, modulator, dit, uncondition."""
+    inference), the token embedding table (the prompt's few rows are gathered, not the table read),
+    SigLIP's pooling head, and each encoder's last block and final norm (the feature is the second-to-last
+    block's). Components: dino, siglip, projector, llm, modulator, dit, uncondition."""
     last = {"dino": f"blocks_{config.dino.depth - 1}", "siglip": f"blocks_{config.siglip.depth - 1}"}
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         keys = [getattr(k, "key", "") for k in path]
         vit = keys[3] if keys[2:3] == ["vision"] else None
-        if "lm_head" in keys or "attn_pool" in keys or (vit and keys[4] in (last[vit], "norm")):
+        if "lm_head" in keys or "embed_tokens" in keys or "attn_pool" in keys or (vit and keys[4] in (last[vit], "norm")):
             continue
         component = vit or (keys[2] if keys[1] == "backbone" else keys[1])
         yield component, keys[-1], leaf
