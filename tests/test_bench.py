@@ -163,6 +163,7 @@ def test_sim_bench_reads_every_rendered_frame():
     policy, record = reading_expert(env, disturb=True)
     hlo, run = rollout.make_rollout(env, policy, 2, record).compile_for(trials)
     assert frames_kept(hlo, 2, 24), "the compiled rollout renders no frame"
+    assert not frames_kept(hlo, 2, 32) and not frames_kept(hlo, 3, 24)  # it looks for these frames only
     means = np.asarray(run(trials, 0)["frame_mean"])
     assert means.shape == (2, 2) and np.all(means > 0)
 
