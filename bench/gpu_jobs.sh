@@ -23,12 +23,12 @@ graphs="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 
 declare -A limit command flags
 job() { limit[$1]=$2; flags[$1]=$3; command[$1]=$4; }
-job eval        300 "" "bench/eval.py --variant qwen05b --policies learned --batches 64,256 --steps 10 --repeats 2 --out {out}"
-# The policy-free baseline of `eval`: every frame rendered at 224 px, disturbed and read.
+job eval        400 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 64,256 --steps 10 --repeats 2 --out {out}"
+# The policy-free baseline alone, up to batch 1,024: every frame rendered at 224 px, disturbed and read.
 job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --steps 10 --repeats 2 --out {out}"
 # Both policies at batch 256 in one process: the learned row and its policy-free baseline side by side.
 job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 256 --steps 10 --repeats 2 --out {out}"
-job sim         240 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --no_render --out {out}"
+job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job sim_render  230 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
