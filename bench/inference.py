@@ -11,8 +11,7 @@ matmul FLOPs counted from the weights (XLA's own count beside it), peak device m
 measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes read / bandwidth,
 FLOPs / matmul rate) follow (the DiT's weights are read once per DDIM step); and the device operations one
 step executes (on the GPU, kernel launches), read from the compiled program, with the step time per
-operation. Needs only jax and flax
-(no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
+operation. Needs only jax and flax (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
 """
 
 from __future__ import annotations
@@ -107,16 +106,11 @@ def used_weights(params, config: CronusConfig):
         yield component, keys[-1], leaf
 
 
-def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
-    return sum(leaf.size * dtype_bytes for _, _, leaf in used_weights(params, config))
-
-
-def streamed_weight_bytes(params, config: CronusConfig, dtype_bytes: int) -> int:
-    """Weight bytes one control step reads from device memory: the backbone's once, the DiT's once per DDIM
-    step. qwen05b's DiT-B is 226 MB in bf16, far more than an H100's 50 MB L2, so no step finds it cached;
-    the modulator's output is step-invariant and computed once."""
-    steps = config.diffusion.sample_steps
-    return sum(leaf.size * dtype_bytes * (steps if component == "dit" else 1)
+def used_weight_bytes(params, config: CronusConfig, dtype_bytes: int, dit_reads: int = 1) -> int:
+    """Bytes of the used weights, each read once, or the DiT's `dit_reads` times: a control step reads
+    them once per DDIM step, since qwen05b's DiT-B (228 MB in bf16) is far larger than an H100's 50 MB L2.
+    The modulator's output is step-invariant and computed once."""
+    return sum(leaf.size * dtype_bytes * (dit_reads if component == "dit" else 1)
                for component, _, leaf in used_weights(params, config))
 
 
@@ -170,7 +164,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     params = jax.block_until_ready(random_params(model, jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(params, config, 2)
-    streamed_bytes = streamed_weight_bytes(params, config, 2)
+    streamed_bytes = used_weight_bytes(params, config, 2, dit_reads=config.diffusion.sample_steps)
     rows = []
     for batch in batches:
         s = config.image_size

@@ -90,7 +90,7 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
     times = []
     for r in range(repeats):
         start = time.perf_counter()
-        jax.block_until_ready(run(trials, jnp.int32(r + 1)))
+        jax.block_until_ready(run(trials, r + 1))
         times.append(time.perf_counter() - start)
     median = float(np.median(times))
     # Unrounded: at a few steps per second, rounding to a tenth would change the rate by percents.
