@@ -29,7 +29,7 @@ job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --
 # Both policies at batch 256 in one process: the learned row and its policy-free baseline side by side.
 job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 256 --steps 10 --repeats 2 --out {out}"
 job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
-job sim_render  230 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
+job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
