@@ -303,3 +303,29 @@ def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, pa
                                atol=1e-5)
     full = cronus.sample_actions(model, params, chunk, rng, guidance_scale=1.5)
     assert float(jnp.max(jnp.abs(full[:, span:] - partial[:, span:]))) > 1e-5  # the two rules do differ
+
+
+def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
+    """cuDNN refuses a key-padding mask of shape (B, 1, 1, S) ("Bias must have same seq length as QKV",
+    H100): `layers.attention` hands it one broadcast to (B, 1, T, S), which masks exactly the same keys.
+    (cuDNN itself needs a GPU; here the call it receives is checked, then run through XLA's kernel.)"""
+    from cronus_jax.model import layers
+
+    q, k, v = (jax.random.normal(jax.random.key(i), (2, t, 4, 8)) for i, t in ((0, 5), (1, 7), (2, 7)))
+    key_padding = jnp.arange(7)[None, None, None, :] < jnp.asarray([7, 3])[:, None, None, None]  # (2, 1, 1, 7)
+    calls = []
+    xla_attention = jax.nn.dot_product_attention
+
+    def recording(q, k, v, *, mask, is_causal, implementation):
+        calls.append((mask.shape, implementation))
+        return xla_attention(q, k, v, mask=mask, is_causal=is_causal, implementation="xla")
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", recording)
+    fused = layers.attention(q, k, v, mask=key_padding, implementation="cudnn")
+    assert calls == [((2, 1, 5, 7), "cudnn")]
+    expected = xla_attention(q, k, v, mask=key_padding, implementation="xla")
+    np.testing.assert_allclose(np.asarray(fused), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    # The second row's last four keys really are masked: changing them leaves its output unchanged.
+    v_changed = v.at[1, 3:].add(100.0)
+    changed = layers.attention(q, k, v_changed, mask=key_padding, implementation="cudnn")
+    np.testing.assert_allclose(np.asarray(changed)[1], np.asarray(fused)[1], rtol=1e-5, atol=1e-5)
