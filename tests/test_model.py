@@ -321,11 +321,11 @@ def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
         return xla_attention(q, k, v, mask=mask, is_causal=is_causal, implementation="xla")
 
     monkeypatch.setattr(jax.nn, "dot_product_attention", recording)
-    fused = layers.attention(q, k, v, mask=key_padding, implementation="cudnn")
+    through_cudnn_path = layers.attention(q, k, v, mask=key_padding, implementation="cudnn")
     assert calls == [((2, 1, 5, 7), "cudnn")]
     expected = xla_attention(q, k, v, mask=key_padding, implementation="xla")
-    np.testing.assert_allclose(np.asarray(fused), np.asarray(expected), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(through_cudnn_path), np.asarray(expected), rtol=1e-6, atol=1e-6)
     # The second row's last four keys really are masked: changing them leaves its output unchanged.
     v_changed = v.at[1, 3:].add(100.0)
     changed = layers.attention(q, k, v_changed, mask=key_padding, implementation="cudnn")
-    np.testing.assert_allclose(np.asarray(changed)[1], np.asarray(fused)[1], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(changed)[1], np.asarray(through_cudnn_path)[1], rtol=1e-5, atol=1e-5)
