@@ -91,6 +91,9 @@ def random_params(model: cronus.CronusVLA, dtype=None) -> dict:
     return jax.tree_util.tree_unflatten(tree, drawn)
 
 
+UNREAD_AT_INFERENCE = frozenset({"lm_head", "embed_tokens", "attn_pool"})  # see `used_weights`
+
+
 def used_weights(params, config: CronusConfig):
     """(component, name, leaf) for every weight one control step reads: all but the LM head (no logits at
     inference), the token embedding table (the prompt's few rows are gathered, not the table read),
@@ -100,7 +103,7 @@ def used_weights(params, config: CronusConfig):
     for path, leaf in jax.tree_util.tree_leaves_with_path(params):
         keys = [getattr(k, "key", "") for k in path]
         vit = keys[3] if keys[2:3] == ["vision"] else None
-        if "lm_head" in keys or "embed_tokens" in keys or "attn_pool" in keys or (vit and keys[4] in (last[vit], "norm")):
+        if UNREAD_AT_INFERENCE.intersection(keys) or (vit and keys[4] in (last[vit], "norm")):
             continue
         component = vit or (keys[2] if keys[1] == "backbone" else keys[1])
         yield component, keys[-1], leaf
