@@ -168,9 +168,15 @@ def test_sim_bench_reads_every_rendered_frame():
     assert means.shape == (2, 2) and np.all(means > 0)
 
     (camera,) = env.task.cameras
-    clean = jax.jit(jax.vmap(env.reset))(rollout.trial_keys(0, trials["trial_id"]), trials).obs[camera]
-    disturbed, _ = jax.vmap(robustness.disturb)(clean, trials["disturbance"], robustness.init_state((24, 24, 3), 2),
-                                                jnp.zeros((2,), jnp.int32))
+
+    @jax.jit  # one program for the reference: disturbing op by op compiled every primitive alone (15 s)
+    def first_frames(trials):
+        clean = jax.vmap(env.reset)(rollout.trial_keys(0, trials["trial_id"]), trials).obs[camera]
+        disturbed, _ = jax.vmap(robustness.disturb)(clean, trials["disturbance"], robustness.init_state((24, 24, 3), 2),
+                                                    jnp.zeros((2,), jnp.int32))
+        return clean, disturbed
+
+    clean, disturbed = first_frames(trials)
     expected = np.asarray(disturbed, np.float64).mean(axis=(1, 2, 3))
     assert not np.allclose(expected, np.asarray(clean, np.float64).mean(axis=(1, 2, 3)))  # the noise shows
     np.testing.assert_allclose(means[:, 0], expected, rtol=1e-5)
