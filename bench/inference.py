@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
+from cronus_jax.model.dit import DIT_KERNELS  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
@@ -160,9 +161,9 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int) ->
 
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
-                  attention: str = "xla") -> list[dict]:
+                  attention: str = "xla", dit_kernels: str = "xla") -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
-    model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention)
+    model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels)
     start = time.perf_counter()
     params = jax.block_until_ready(random_params(model, jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
@@ -195,6 +196,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
+                     "dit_kernels": dit_kernels,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
@@ -219,6 +221,8 @@ def main() -> None:
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
+    parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
+                        help="pallas: the DiT blocks as fused Pallas kernels (cronus_jax/model/dit_kernels.py)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
@@ -226,7 +230,8 @@ def main() -> None:
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
-        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention)
+        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention,
+                              args.dit_kernels)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

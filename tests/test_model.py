@@ -1,5 +1,7 @@
 """Behaviour of the tiny CronusVLA model: causality, padding, stop-gradient history, guidance, stage 1."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -329,3 +331,69 @@ def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
     v_changed = v.at[1, 3:].add(100.0)
     changed = layers.attention(q, k, v_changed, mask=key_padding, implementation="cudnn")
     np.testing.assert_allclose(np.asarray(changed)[1], np.asarray(through_cudnn_path)[1], rtol=1e-5, atol=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------------
+# The DiT blocks as fused Pallas kernels (inference)
+
+
+def _with_random_dit_biases(params):
+    """Non-zero biases everywhere in the DiT, so padded keys would not look like zeros to the attention."""
+    def perturb(path, leaf):
+        name = jax.tree_util.keystr(path)
+        return leaf + 0.1 * jax.random.normal(jax.random.key(len(name)), leaf.shape) if "bias" in name else leaf
+
+    return {"params": {**params["params"],
+                       "dit": jax.tree_util.tree_map_with_path(perturb, params["params"]["dit"])}}
+
+
+def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params):
+    """`dit_kernels="pallas"` (six fused kernels per block, run by Pallas's interpreter on CPU) gives the
+    XLA blocks' DDIM + guidance result: the 17 tokens and 9 condition tokens are padded to 32 and 16, so a
+    mask that let padding in, a head sliced at the wrong column or a dropped residual would show."""
+    params = _with_random_dit_biases(params)
+    fused_model = cronus.CronusVLA(tiny_config, dit_kernels="pallas")
+    chunk = jax.random.normal(jax.random.key(7), (B, tiny_config.num_frames, tiny_config.llm.width))
+    sample = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
+    reference, fused = sample(model, params, chunk), sample(fused_model, params, chunk)
+    assert float(jnp.std(reference)) > 0.05  # the decoder does respond to its inputs
+    np.testing.assert_allclose(np.asarray(fused), np.asarray(reference), rtol=1e-4, atol=1e-5)
+
+
+def test_pallas_dit_kernels_lower_to_triton_at_the_release_dit_size():
+    """The kernels obey the Triton lowering's rules (power-of-two arrays, >= 16 matmul sides) at DiT-B
+    (width 768, 12 heads, 12 blocks, chunk 16, 9 condition tokens): `jax.export` lowers them for CUDA on
+    this CPU-only machine, six Triton calls per block."""
+    import re
+
+    from cronus_jax.model import dit_kernels
+    from cronus_jax.model.config import DecoderConfig
+    from cronus_jax.model.dit import DiT
+
+    c = DecoderConfig()
+    args = (jnp.zeros((2, c.chunk_length, c.action_dim)), jnp.zeros((2,), jnp.int32), jnp.zeros((2, 9, c.width)))
+    shapes = jax.eval_shape(DiT(c).init, jax.random.key(0), *args)["params"]
+    blocks = [jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), shapes[f"blocks_{i}"])
+              for i in range(c.depth)]
+    x = jax.ShapeDtypeStruct((2, 1 + c.chunk_length, c.width), jnp.bfloat16)
+    context = jax.ShapeDtypeStruct((2, 9, c.width), jnp.bfloat16)
+    run = jax.jit(lambda p, x, ctx: dit_kernels.fused_blocks(p, x, ctx, heads=c.heads, eps=c.norm_eps,
+                                                             interpret=False))
+    triton = "__gpu$xla.gpu.triton"  # Pallas's Triton call: exportable only with its check disabled
+    module = jax.export.export(run, platforms=("cuda",), disabled_checks=[
+        jax.export.DisabledSafetyCheck.custom_call(triton)])(blocks, x, context).mlir_module()
+    triton_calls = re.findall(r'custom_call @__gpu\$xla\.gpu\.triton\(.*?name = "(dit_\w+)"', module)
+    assert len(triton_calls) == 6 * c.depth
+    assert triton_calls[:6] == ["dit_dense_ln", "dit_attention", "dit_dense_ln", "dit_attention", "dit_dense_ln",
+                                "dit_dense"]
+
+
+def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
+    dit = dataclasses.replace(tiny_config.decoder, width=96, heads=4)  # head_dim 24: no power of two
+    config = dataclasses.replace(tiny_config, decoder=dit)
+    expected = r"dit_kernels='pallas' cannot run this DiT: head_dim 24 \(width 96 / heads 4\) must be a power of two"
+    with pytest.raises(ValueError, match=expected):
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, dit_kernels="pallas"), jax.random.key(0)))
+    with pytest.raises(ValueError, match=r"dit_kernels 'triton'; expected one of \('xla', 'pallas'\)"):
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
+                                                  jax.random.key(0)))

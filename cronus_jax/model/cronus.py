@@ -17,7 +17,7 @@ from cronus_jax.actions import ActionTokenizer
 from cronus_jax.model import diffusion
 from cronus_jax.model.backbone import Backbone
 from cronus_jax.model.config import CronusConfig
-from cronus_jax.model.dit import DiT
+from cronus_jax.model.dit import DIT_KERNELS, DiT
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype
 from cronus_jax.model.modulator import Modulator
 
@@ -28,21 +28,27 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 class CronusVLA(nn.Module):
     """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16).
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
-    one layer per stack in the compiled program; the parameters and the results are the same either way."""
+    one layer per stack in the compiled program; the parameters and the results are the same either way.
+    `dit_kernels`: "xla", or "pallas" for the DiT blocks as fused Pallas kernels (`dit_kernels.py`;
+    inference only: fewer, larger kernels for the launch-bound DDIM loop)."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    dit_kernels: str = "xla"
 
     def setup(self):
         c = self.config
         if self.attention_impl not in ATTENTION_IMPLEMENTATIONS:
             raise ValueError(f"attention_impl {self.attention_impl!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+        if self.dit_kernels not in DIT_KERNELS:
+            raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
         self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
-        self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="dit")
+        self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.dit_kernels,
+                       name="dit")
         self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
 
     def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:

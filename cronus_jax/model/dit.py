@@ -15,6 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cronus_jax.model import dit_kernels
 from cronus_jax.model.config import DecoderConfig
 from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init, run_layers
 
@@ -60,19 +61,27 @@ class DiTBlock(nn.Module):
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
 
+DIT_KERNELS = ("xla", "pallas")
+
+
 class DiT(nn.Module):
-    """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result."""
+    """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
+    `kernels`: "xla", or "pallas" for the blocks as fused Pallas kernels (`dit_kernels`; inference only,
+    no gradient; interpreted off the GPU)."""
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    kernels: str = "xla"
 
     @nn.compact
     def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array) -> jax.Array:
         """noisy_actions (B, K, A), t (B,) int, context (B, C, width) -> predicted noise (B, K, A)."""
         c = self.config
+        if self.kernels == "pallas":
+            dit_kernels.check_block_shapes(c.width, c.heads, int(c.width * c.mlp_ratio))
         actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
             noisy_actions.astype(self.dtype))
         step = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
@@ -81,7 +90,12 @@ class DiT(nn.Module):
         x = x + pos.astype(x.dtype)
         block = nn.remat(DiTBlock) if self.remat else DiTBlock
         blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
-        x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
+        if self.kernels == "pallas" and not self.is_initializing():
+            params = self.variables["params"]
+            x = dit_kernels.fused_blocks([params[f"blocks_{i}"] for i in range(c.depth)], x,
+                                         context.astype(self.dtype), heads=c.heads, eps=c.norm_eps)
+        else:
+            x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
         x = nn.LayerNorm(c.norm_eps, use_bias=False, use_scale=False, dtype=self.dtype, name="final_norm")(x)
         out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
         return out[:, 1:].astype(jnp.float32)
