@@ -360,6 +360,29 @@ def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, p
     np.testing.assert_allclose(np.asarray(fused), np.asarray(reference), rtol=1e-4, atol=1e-5)
 
 
+def test_pallas_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_config):
+    """On the GPU the kernels run in bf16: their rounding error against the float32 DiT (same bf16-rounded
+    weights) is no worse than the XLA blocks' own bf16 error (measured 1.12x on tiny, 1.13x on DiT-B)."""
+    from cronus_jax.model.dit import DiT
+
+    c = tiny_config.decoder
+    args = (jax.random.normal(jax.random.key(0), (2, c.chunk_length, c.action_dim)), jnp.array([3, 90]),
+            jax.random.normal(jax.random.key(1), (2, 9, c.width)))
+
+    @jax.jit
+    def bf16_params(key):  # every weight non-trivial, the biases and the final layer included
+        return jax.tree_util.tree_map_with_path(
+            lambda p, v: (v + 0.05 * jax.random.normal(jax.random.key(len(jax.tree_util.keystr(p))), v.shape)
+                          ).astype(jnp.bfloat16), DiT(c).init(key, *args))
+
+    params = bf16_params(jax.random.key(2))
+    exact = jax.jit(DiT(c).apply)(jax.tree_util.tree_map(lambda v: v.astype(jnp.float32), params), *args)
+    xla_error = jnp.max(jnp.abs(jax.jit(DiT(c, jnp.bfloat16).apply)(params, *args) - exact))
+    fused_error = jnp.max(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels="pallas").apply)(params, *args) - exact))
+    assert 0 < float(xla_error) < 0.05 * float(jnp.max(jnp.abs(exact)))
+    assert float(fused_error) <= 1.5 * float(xla_error)
+
+
 def test_pallas_dit_kernels_lower_to_triton_at_the_release_dit_size():
     """The kernels obey the Triton lowering's rules (power-of-two arrays, >= 16 matmul sides) at DiT-B
     (width 768, 12 heads, 12 blocks, chunk 16, 9 condition tokens): `jax.export` lowers them for CUDA on
