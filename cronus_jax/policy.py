@@ -23,6 +23,7 @@ from cronus_jax import actions as act
 from cronus_jax import text
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
+from cronus_jax.model.dit import DIT_KERNELS
 from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
@@ -175,15 +176,18 @@ def _tokenizer(spec: dict) -> Any:
 
 class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
-    centre crop. The ensemble horizon defaults to WidowX's 7."""
+    centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: "xla", or "pallas" for the
+    DiT blocks as fused kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16):
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
-        self.model = cronus.CronusVLA(config, dtype)
+        if dit_kernels not in DIT_KERNELS:
+            raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
+        self.model = cronus.CronusVLA(config, dtype, dit_kernels=dit_kernels)
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)

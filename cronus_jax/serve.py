@@ -165,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--crop_area", type=float, default=1.0,
                         help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
+    parser.add_argument("--dit_kernels", default="xla",
+                        help="'xla', or 'pallas': the DiT blocks as fused Pallas kernels (for NVIDIA GPUs)")
     args = parser.parse_args(argv)
     from cronus_jax.policy import InferenceSettings, Policy
 
@@ -172,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                                  release_guidance=args.release_guidance, execution=args.execution,
                                  horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
     try:
-        policy = Policy.load(args.bundle, settings=settings, seed=args.seed)
+        policy = Policy.load(args.bundle, settings=settings, seed=args.seed, dit_kernels=args.dit_kernels)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
                                                             "image_size": policy.config.image_size,
                                                             "settings": dataclasses.asdict(policy.settings)})
