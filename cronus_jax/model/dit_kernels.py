@@ -7,8 +7,10 @@ LayerNorm + cross-attention query; cross-attention + projection + residual; Laye
 fc2 + residual. The parameters are the DiT's own (`dit.DiTBlock`'s tree); no gradient is defined.
 
 Layout: activations are (S, T, W) with T a power of two (the Triton lowering asks for power-of-two
-arrays); rows past `length` are padding, never attended to. Off the GPU the kernels run in Pallas's
-interpreter, which is how the tests compare them with the XLA blocks.
+arrays); rows past `length` are padding, never attended to. Each program takes one sample's rows and 128
+output columns: the most programs at batch 1, the closed-loop case this is for. At large batches every
+sample's program re-reads the weight tile (from L2), and XLA's GEMMs may be faster. Off the GPU the kernels
+run in Pallas's interpreter, which is how the tests compare them with the XLA blocks.
 """
 
 from __future__ import annotations
