@@ -103,8 +103,9 @@ def _column_tile(tokens: int, cols: int) -> pl.BlockSpec:
     return pl.BlockSpec((None, tokens, cols), lambda i, j: (i, 0, j))
 
 
-def _weight_tiles(kernel: jax.Array, bias: jax.Array, cols: int) -> list[pl.BlockSpec]:
-    return [pl.BlockSpec((kernel.shape[0], cols), lambda i, j: (0, j)), pl.BlockSpec((cols,), lambda i, j: (j,))]
+def _weight_tiles(depth: int, cols: int) -> list[pl.BlockSpec]:
+    """The kernel's (depth, cols) column tile and the bias's matching slice."""
+    return [pl.BlockSpec((depth, cols), lambda i, j: (0, j)), pl.BlockSpec((cols,), lambda i, j: (j,))]
 
 
 def fused_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, normalize: bool = False,
@@ -118,7 +119,7 @@ def fused_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, normalize: 
     s, t, width = x.shape
     n = kernel.shape[1]
     cols = _block(n, COLUMN_BLOCK)
-    in_specs = [_whole_sample(x), *_weight_tiles(kernel, bias, cols)]
+    in_specs = [_whole_sample(x), *_weight_tiles(width, cols)]
     args = [x, kernel.astype(x.dtype), bias.astype(x.dtype)]
     if residual is not None:
         in_specs.append(_column_tile(t, cols))
@@ -167,7 +168,7 @@ def fused_attention(queries: jax.Array, keys_values: jax.Array, kernel: jax.Arra
     return pl.pallas_call(
         body, out_shape=jax.ShapeDtypeStruct((s, t, width), queries.dtype), grid=(s, width // cols),
         in_specs=[_whole_sample(queries), _whole_sample(keys_values), _whole_sample(keys_values),
-                  *_weight_tiles(kernel, bias, cols), _column_tile(t, cols)],
+                  *_weight_tiles(kernel.shape[0], cols), _column_tile(t, cols)],
         out_specs=_column_tile(t, cols), name="dit_attention", **_mode(interpret),
     )(queries, keys_values, keys_values, kernel.astype(queries.dtype), bias.astype(queries.dtype), residual)
 
