@@ -411,6 +411,21 @@ def test_pallas_dit_kernels_lower_to_triton_at_the_release_dit_size():
                                 "dit_dense"]
 
 
+def test_pallas_dense_tiles_read_each_weight_once_at_batch_one_and_spread_it_over_many_programs():
+    """At batch 1 with guidance (2 samples x 32 padded tokens) one row tile holds both samples, so each weight
+    tile is read once, and the columns are split until many programs stream the weights at once (one
+    program alone reads a weight far slower than the card can). At batch 64 the rows alone give enough
+    programs, and the tiles stay 128 columns wide."""
+    from cronus_jax.model import dit_kernels
+
+    for n in (768, 2304, 3072):  # DiT-B's projections, qkv and fc1
+        row_block, cols = dit_kernels.dense_tiles(2 * 32, n)
+        assert row_block == 2 * 32 and n % cols == 0 and cols >= 16
+        assert n // cols >= 48, (n, cols)
+    assert dit_kernels.dense_tiles(128 * 32, 768) == (64, 128)
+    assert dit_kernels.column_block(2, 768) == 16  # the attention kernel's, one row program per sample
+
+
 def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     dit = dataclasses.replace(tiny_config.decoder, width=96, heads=4)  # head_dim 24: no power of two
     config = dataclasses.replace(tiny_config, decoder=dit)

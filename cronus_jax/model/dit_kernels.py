@@ -7,10 +7,12 @@ LayerNorm + cross-attention query; cross-attention + projection + residual; Laye
 fc2 + residual. The parameters are the DiT's own (`dit.DiTBlock`'s tree); no gradient is defined.
 
 Layout: activations are (S, T, W) with T a power of two (the Triton lowering asks for power-of-two
-arrays); rows past `length` are padding, never attended to. Each program takes one sample's rows and 128
-output columns: the most programs at batch 1, the closed-loop case this is for. At large batches every
-sample's program re-reads the weight tile (from L2), and XLA's GEMMs may be faster. Off the GPU the kernels
-run in Pallas's interpreter, which is how the tests compare them with the XLA blocks.
+arrays); rows past `length` are padding, never attended to. The dense kernels see all S*T rows as one
+matrix, so at batch 1 the guided and unguided rows share one read of each weight tile, and they split the
+output columns finely enough that many programs (streaming multiprocessors) stream the weights at once: a
+batch-1 step is bound by how fast the weights arrive, and one program alone reads far slower than the card.
+The attention kernels take one sample each. Off the GPU the kernels run in Pallas's interpreter, which is
+how the tests compare them with the XLA blocks.
 """
 
 from __future__ import annotations
@@ -23,8 +25,11 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pallas_triton
 
-COLUMN_BLOCK = 128  # output columns per program
+COLUMN_BLOCK = 128  # most output columns per program
+MIN_COLUMN_BLOCK = 16  # Triton's smallest matmul side
+ROW_BLOCK = 64  # most rows per dense program
 MAX_DEPTH_BLOCK = 256  # contraction chunk: a power of two dividing the width
+TARGET_PROGRAMS = 132  # an H100's streaming multiprocessors: narrower column tiles until this many programs
 
 
 def next_power_of_two(n: int) -> int:
@@ -37,6 +42,21 @@ def _block(n: int, cap: int) -> int:
     while n % block:
         block //= 2
     return block
+
+
+def column_block(row_programs: int, n: int) -> int:
+    """Output columns per program: halved from COLUMN_BLOCK (down to MIN_COLUMN_BLOCK) until the
+    row_programs x (n / columns) programs number TARGET_PROGRAMS."""
+    cols = _block(n, COLUMN_BLOCK)
+    while cols > MIN_COLUMN_BLOCK and row_programs * (n // cols) < TARGET_PROGRAMS:
+        cols //= 2
+    return cols
+
+
+def dense_tiles(rows: int, n: int) -> tuple[int, int]:
+    """(rows, columns) of one dense program's tile of a (rows, n) output."""
+    row_block = _block(rows, ROW_BLOCK)
+    return row_block, column_block(rows // row_block, n)
 
 
 def _mode(interpret: bool | None) -> dict[str, Any]:
@@ -118,17 +138,21 @@ def fused_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, normalize: 
     """
     s, t, width = x.shape
     n = kernel.shape[1]
-    cols = _block(n, COLUMN_BLOCK)
-    in_specs = [_whole_sample(x), *_weight_tiles(width, cols)]
-    args = [x, kernel.astype(x.dtype), bias.astype(x.dtype)]
+    rows = s * t
+    row_block, cols = dense_tiles(rows, n)
+    row_tile = pl.BlockSpec((row_block, width), lambda i, j: (i, 0))
+    out_tile = pl.BlockSpec((row_block, cols), lambda i, j: (i, j))
+    in_specs = [row_tile, *_weight_tiles(width, cols)]
+    args = [x.reshape(rows, width), kernel.astype(x.dtype), bias.astype(x.dtype)]
     if residual is not None:
-        in_specs.append(_column_tile(t, cols))
-        args.append(residual.astype(x.dtype))
+        in_specs.append(out_tile)
+        args.append(residual.astype(x.dtype).reshape(rows, n))
     body = functools.partial(_dense_kernel, width=width, block=_block(width, MAX_DEPTH_BLOCK), normalize=normalize,
                              eps=eps, gelu=gelu, residual=residual is not None)
-    return pl.pallas_call(body, out_shape=jax.ShapeDtypeStruct((s, t, n), x.dtype), grid=(s, n // cols),
-                          in_specs=in_specs, out_specs=_column_tile(t, cols),
-                          name="dit_dense_ln" if normalize else "dit_dense", **_mode(interpret))(*args)
+    out = pl.pallas_call(body, out_shape=jax.ShapeDtypeStruct((rows, n), x.dtype),
+                         grid=(rows // row_block, n // cols), in_specs=in_specs, out_specs=out_tile,
+                         name="dit_dense_ln" if normalize else "dit_dense", **_mode(interpret))(*args)
+    return out.reshape(s, t, n)
 
 
 def _attention_kernel(q_ref, k_ref, v_ref, w_ref, b_ref, r_ref, o_ref, *, heads: int, head_dim: int,
@@ -162,7 +186,7 @@ def fused_attention(queries: jax.Array, keys_values: jax.Array, kernel: jax.Arra
     """
     s, t, _ = queries.shape
     width = kernel.shape[1]
-    cols = _block(width, COLUMN_BLOCK)
+    cols = column_block(s, width)
     body = functools.partial(_attention_kernel, heads=heads, head_dim=kernel.shape[0] // heads, offsets=offsets,
                              length=length)
     return pl.pallas_call(
