@@ -28,7 +28,7 @@ from jax.experimental.pallas import triton as pallas_triton
 COLUMN_BLOCK = 128  # most output columns per program
 MIN_COLUMN_BLOCK = 16  # Triton's smallest matmul side
 ROW_BLOCK = 64  # most rows per dense program
-MAX_DEPTH_BLOCK = 256  # contraction chunk: a power of two dividing the width
+MAX_DEPTH_BLOCK = 128  # contraction chunk dividing the width: within Triton's usual matmul K tiles (32-128)
 TARGET_PROGRAMS = 132  # an H100's streaming multiprocessors: narrower column tiles until this many programs
 
 
