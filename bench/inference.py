@@ -26,6 +26,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
@@ -77,19 +78,31 @@ def gib(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
+# Leaves up to this size are drawn on the host: norms and biases come in many distinct shapes, and on the
+# device each shape is its own compiled program (30 of them took 14-22 s of a tiny-config CPU bench).
+HOST_DRAWN_MAX_ELEMENTS = 1 << 16
+
+
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _scaled_normal(key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
     return 0.02 * jax.random.normal(key, shape, dtype)
 
 
 def random_params(model: cronus.CronusVLA, dtype=None) -> dict:
-    """N(0, 0.02) weights of the right shapes, drawn on the device directly in `dtype` (default: each
-    parameter's own). One small program per distinct shape: a single program drawing every leaf took XLA
-    minutes to compile."""
+    """N(0, 0.02) weights of the right shapes in `dtype` (default: each parameter's own). Large leaves are
+    drawn on the device directly, one small program per distinct shape (a single program drawing every leaf
+    took XLA minutes to compile); small ones on the host."""
     leaves, tree = jax.tree_util.tree_flatten(cronus.abstract_params(model))
     keys = jax.random.split(jax.random.key(0), len(leaves))
-    drawn = [_scaled_normal(k, s.shape, dtype or s.dtype) for k, s in zip(keys, leaves)]
-    return jax.tree_util.tree_unflatten(tree, drawn)
+    host = np.random.default_rng(0)
+
+    def draw(key, leaf):
+        leaf_dtype = dtype or leaf.dtype
+        if leaf.size > HOST_DRAWN_MAX_ELEMENTS:
+            return _scaled_normal(key, leaf.shape, leaf_dtype)
+        return jax.device_put((0.02 * host.standard_normal(leaf.shape, np.float32)).astype(leaf_dtype))
+
+    return jax.tree_util.tree_unflatten(tree, [draw(k, s) for k, s in zip(keys, leaves)])
 
 
 UNREAD_AT_INFERENCE = frozenset({"lm_head", "embed_tokens", "attn_pool"})  # see `used_weights`
