@@ -91,20 +91,24 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
         b = trials["trial_id"].shape[0]
         limit = jnp.minimum(jnp.max(trials["episode_steps"]), steps)
 
-        def step(state, ps, t):
+        def decide(state, ps, t):
+            """The policy's actions and the step's recorded rows, before the physics moves on."""
             key = jax.random.fold_in(jax.random.PRNGKey(seed), t)
             actions, ps = policy.step(params, ps, state, key)
             out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
                    **(policy.record(ps) if policy.record else {})}
-            return jax.vmap(env.step)(state, actions), ps, {k: out[k][rows] for k in record}
+            return actions, ps, {k: out[k][rows] for k in record}
 
         ps = policy.init(b)
-        shapes = jax.eval_shape(lambda: step(state, ps, jnp.int32(0))[2])
+        # The buffers' shapes come from tracing the policy alone: tracing the physics and the renderer a second
+        # time only for them took 10-15 s of every rollout's compile on the CPU.
+        shapes = jax.eval_shape(lambda: decide(state, ps, jnp.int32(0))[2]) if record else {}
         buffers = {k: jnp.zeros((steps,) + v.shape, v.dtype) for k, v in shapes.items()}
 
         def body(carry):
             t, state, ps, buffers = carry
-            state, ps, out = step(state, ps, t)
+            actions, ps, out = decide(state, ps, t)
+            state = jax.vmap(env.step)(state, actions)
             return t + 1, state, ps, {k: buffers[k].at[t].set(out[k]) for k in buffers}
 
         _, state, _, buffers = jax.lax.while_loop(lambda c: c[0] < limit, body, (jnp.int32(0), state, ps, buffers))
