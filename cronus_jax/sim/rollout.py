@@ -101,7 +101,7 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 
         ps = policy.init(b)
         # The buffers' shapes come from tracing the policy alone: tracing the physics and the renderer a second
-        # time only for them took 10-15 s of every rollout's compile on the CPU.
+        # time only for them took about 12 s of every rollout's lowering on the CPU.
         shapes = jax.eval_shape(lambda: decide(state, ps, jnp.int32(0))[2]) if record else {}
         buffers = {k: jnp.zeros((steps,) + v.shape, v.dtype) for k, v in shapes.items()}
 
