@@ -15,7 +15,7 @@ import pytest
 
 from cronus_jax.model.config import ConfigError
 from cronus_jax.train import checkpoint
-from cronus_jax.train.loop import TrainingDiverged, plan, train
+from cronus_jax.train.loop import TrainingDiverged, initial_state, plan, setup, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(batch_size=2, episodes=4, episode_length=6)
@@ -99,18 +99,17 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state.params))
 
 
-def test_stage1_to_stage2_keeps_the_backbone_bit_identical(tmp_path, four_steps):
+def test_stage1_to_stage2_keeps_the_backbone_bit_identical(tmp_path):
     stage1 = tmp_path / "stage1"
     train(_config("pretrain", steps=2), stage1, progress=False)
     s1_params, assets = checkpoint.restore_params(stage1)
     assert assets["config"]["stage"] == "pretrain"
 
-    stage2 = tmp_path / "stage2"
+    # Stage 2's first state, as train() builds it when its workdir holds no checkpoint (a step with lr = 0
+    # would have shown the same, at the cost of compiling a training step of its own).
     config = _config(steps=1)
     config.init.checkpoint = str(stage1)
-    config.optim.lr = 0.0  # one step that changes nothing, so the saved params are the initial ones
-    train(config, stage2, progress=False)
-    s2_params, _ = checkpoint.restore_params(stage2)
+    s2_params = jax.device_get(initial_state(setup(config), config).params)
     _assert_trees_equal(s1_params["params"]["backbone"], s2_params["params"]["backbone"])
     # the decoder is not stage 1's (different frame count: stage 1 has one frame, stage 2 four)
     assert s1_params["params"]["uncondition"].shape != s2_params["params"]["uncondition"].shape
