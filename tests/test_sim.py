@@ -220,22 +220,6 @@ def test_bridge_expert_succeeds_and_random_does_not(bridge_env):
                           record_runs=np.asarray([6]))
 
 
-def test_bridge_camera_sees_source_and_target():
-    env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=64)
-    m = env.mj_model
-    for tid in (0, 77):
-        state = jax.jit(env.reset)(jax.random.PRNGKey(0), env.trial(tid))
-        spec = env.render_specs[0]
-        from cronus_jax.sim import render
-
-        seg = np.asarray(jax.jit(lambda d: render.render(spec, d)["segmentation"])(state.pipeline_state.data))
-        task = int(env.task.trials["task"][tid])
-        visible = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in np.unique(seg) if g >= 0}
-        assert bridge.SOURCES[task].geoms[0][0] in visible, visible
-        assert any(g[0] in visible for g in bridge.TARGETS[task].geoms), visible
-        assert state.obs[bridge.CAMERA].shape == (64, 64, 3) and state.obs[bridge.CAMERA].dtype == jnp.uint8
-
-
 def test_bad_suite_and_robot_names_are_reported():
     with pytest.raises(ValueError, match="suite 'nope' is unknown"):
         make_task("nope")
@@ -243,24 +227,32 @@ def test_bad_suite_and_robot_names_are_reported():
         robots.get_robot("ur5")
 
 
-def test_bridge_render_matches_mujoco_renderer():
-    """The suite's own camera on a placed trial: segmentation and depth against mujoco.Renderer (EGL)."""
+def test_bridge_render_matches_mujoco_renderer_and_sees_source_and_target():
+    """The suite's own camera on placed trials, as the env renders it: segmentation and depth against
+    mujoco.Renderer (EGL), the task's source and target in view, and the observed image. One compiled
+    reset and one compiled render serve both trials."""
     from cronus_jax.sim import render
     from cronus_jax.sim.scenes import mujoco_render
 
-    env = ManipulationEnv(make_task("widowx_bridge"), render_images=False)
-    m = env.mj_model
+    env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=96)
+    m, spec = env.mj_model, env.render_specs[0]
+    reset = jax.jit(env.reset)
+    seg_and_depth = jax.jit(lambda d: {k: v for k, v in render.render(spec, d).items() if k != "rgb"})
     for tid in (5, 77):
-        state = jax.jit(env.reset)(jax.random.PRNGKey(0), env.trial(tid))
+        state = reset(jax.random.PRNGKey(0), env.trial(tid))
+        assert state.obs[bridge.CAMERA].shape == (96, 96, 3) and state.obs[bridge.CAMERA].dtype == jnp.uint8
         d = mujoco.MjData(m)
         d.qpos[:] = np.asarray(state.pipeline_state.data.qpos)
         d.mocap_pos[:] = np.asarray(state.pipeline_state.data.mocap_pos)
         d.mocap_quat[:] = np.asarray(state.pipeline_state.data.mocap_quat)
         mujoco.mj_forward(m, d)
-        spec = render.RenderSpec.from_model(m, camera=bridge.CAMERA, height=96, width=96, data=d)
-        ours = jax.jit(functools.partial(render.render, spec))(state.pipeline_state.data)
+        ours = jax.device_get(seg_and_depth(state.pipeline_state.data))
         _, depth, seg = mujoco_render(m, d, bridge.CAMERA, 96, 96)
-        agree = np.mean(np.asarray(ours["segmentation"]) == seg)
+        agree = np.mean(ours["segmentation"] == seg)
         assert agree >= 0.98, agree
-        both = (seg >= 0) & (np.asarray(ours["segmentation"]) == seg)
-        assert np.median(np.abs(np.asarray(ours["depth"])[both] - depth[both])) < 1e-3
+        both = (seg >= 0) & (ours["segmentation"] == seg)
+        assert np.median(np.abs(ours["depth"][both] - depth[both])) < 1e-3
+        task = int(env.task.trials["task"][tid])
+        visible = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in np.unique(ours["segmentation"]) if g >= 0}
+        assert bridge.SOURCES[task].geoms[0][0] in visible, visible
+        assert any(g[0] in visible for g in bridge.TARGETS[task].geoms), visible
