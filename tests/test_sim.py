@@ -205,7 +205,7 @@ def test_bridge_expert_succeeds_and_random_does_not(bridge_env):
     ids = np.asarray([0, 30, 53, 77, 0, 53])  # the expert on one trial per task (both orientations), then random
     chance = np.asarray([False] * 4 + [True] * 2)
     # One trial per batch, as eval.py runs on CPU: each stops at its own 60 or 120 steps, and batching
-    # slows XLA's CPU step down (two batches of 3 took 339 s of CI, one at a time 134 s alone). The two
+    # slows XLA's CPU step down (two batches of 3 took 339 s of CI, one at a time 155 s alone). The two
     # filmed runs sit in different batches.
     result = rollout.run_suite(bridge_env, _expert_or_random(bridge_env), trial_ids=ids, batch_size=1,
                                extra={"random": chance}, record=("placed",), record_runs=np.asarray([4, 1]))
