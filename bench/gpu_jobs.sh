@@ -36,6 +36,8 @@ job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
 job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --out {out}"
+# Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
+job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --out {out}"
 job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
 job inf_base    90  "" "bench/inference.py --variants qwen05b --batches 1 --parts --out {out}"

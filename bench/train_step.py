@@ -4,10 +4,13 @@ device arrays, at several per-device batch sizes.
     python bench/train_step.py --variant qwen05b --stage post_train --batches 8 16 32 --out train.json
     python bench/train_step.py --variant tiny --batches 2 --iters 2        # CPU smoke run
     python bench/train_step.py --variant tiny --depth 12 --scan-layers     # compile time against depth
+    python bench/train_step.py --variant qwen05b --batches 16 32 --remat --remat-policy dots_with_no_batch_dims_saveable
 
 Reports the step's compilation time, the median step time, samples/s, the step's matmul FLOPs counted from
 the weights (XLA's count beside it), MFU against the measured bf16 matmul rate (and against the card's
-nominal dense bf16 peak, if given with --peak-tflops), and peak memory.
+nominal dense bf16 peak, if given with --peak-tflops), peak memory as measured (GPU) and as XLA's buffer
+assignment plans it for the compiled step (any backend, before it runs; `--remat --remat-policy` trades it
+for recomputation).
 The last line printed is the whole result as one JSON object.
 """
 
@@ -28,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.sharding import put_batch  # noqa: E402
@@ -45,6 +48,15 @@ def analytic_train_flops(params, config, stage: str, batch: int) -> float:
     if stage == "pretrain":
         return float(batch * 3 * (frame + 2 * TEXT_TOKENS * config.llm.vocab_size * config.llm.width))
     return float(batch * (3 * frame + config.num_past_frames * frame + 3 * config.diffusion.repeated_steps * head))
+
+
+def compiled_memory_gib(memory) -> float | None:
+    """What XLA's buffer assignment holds at once for the compiled step (arguments, outputs and temporaries,
+    donated buffers counted once), known before it runs; None where the backend does not say."""
+    if memory is None:
+        return None
+    held = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
+    return (held - memory.alias_size_in_bytes) / 2**30
 
 
 def synthetic_batch(stage: str, model, batch: int):
@@ -68,6 +80,8 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--remat", action="store_true")
+    parser.add_argument("--remat-policy", default="nothing_saveable", choices=REMAT_POLICIES,
+                        help="with --remat: what each layer keeps for the backward pass")
     parser.add_argument("--scan-layers", action="store_true", help="each layer stack as one lax.scan")
     parser.add_argument("--depth", type=int, default=None,
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
@@ -84,6 +98,7 @@ def main() -> None:
             config.model.num_past_frames = 0
         config.data.batch_size = batch * jax.device_count()
         config.train.remat = args.remat
+        config.train.remat_policy = args.remat_policy
         config.train.scan_layers = args.scan_layers
         config.train.attention = args.attention
         if args.depth is not None:
@@ -97,6 +112,7 @@ def main() -> None:
             start = time.perf_counter()
             compiled = s.step_fn.lower(state, data).compile()
             compile_s = time.perf_counter() - start
+            memory = compiled.memory_analysis()
             cost = compiled.cost_analysis()
             xla_flops = float((cost[0] if isinstance(cost, list) else cost).get("flops", float("nan")))
             flops = analytic_train_flops(state.params, s.plan.model_config, args.stage, config.data.batch_size)
@@ -113,11 +129,12 @@ def main() -> None:
             break
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
-               "remat": args.remat, "scan_layers": args.scan_layers, "depth": args.depth,
+               "remat": args.remat, "remat_policy": args.remat_policy if args.remat else None,
+               "scan_layers": args.scan_layers, "depth": args.depth,
                "compile_s": compile_s, "median_s": median, "loss": float(holder["loss"]),
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
-               "peak_memory_gib": peak_memory_gib()}
+               "peak_memory_gib": peak_memory_gib(), "compiled_memory_gib": compiled_memory_gib(memory)}
         if args.peak_tflops:
             row["mfu_nominal_peak"] = flops / median / (args.peak_tflops * 1e12)
         rows.append(row)

@@ -107,9 +107,63 @@ def test_train_step_bench_reports_mfu():
     assert _positive(row["median_s"]) and _positive(row["flops"]) and math.isfinite(row["loss"])
     assert row["samples_per_s"] == pytest.approx(2 / row["median_s"])
     assert 0 < row["mfu_measured_peak"] < 1
+    assert row["remat_policy"] is None and _positive(row["compiled_memory_gib"])
     # The MFU numerator is counted from the weights; on CPU, XLA's count of the same step (which has no
     # loops to undercount) is the independent check. Elementwise work makes XLA's a little higher.
     assert 0.85 < row["flops"] / row["xla_flops"] < 1.05
+
+
+def test_matmul_dtypes_bench_finds_the_bf16_step_and_the_flops_mfu_divides_by():
+    """bench/matmul_dtypes.py on the tiny step in bf16: every matmul has bf16 operands except the attention
+    backward's (float32 logit gradients against bf16 queries and keys, from jax's XLA attention), and its
+    count of the step's dot_generals agrees with the analytic FLOPs that the training bench's MFU divides by."""
+    result = run_bench("matmul_dtypes.py", "--variant", "tiny", "--batch", "2")
+    assert result["precision"] == "bfloat16" and result["while_loops"] == 0
+    assert _positive(result["matmul_flops"]) and 0.9 < result["bf16_share"] < 1
+    assert 0.97 < result["analytic_over_counted"] < 1.05
+    assert {tuple(d["dtypes"]) for d in result["by_dtype"]} == {("bfloat16", "bfloat16"), ("float32", "bfloat16")}
+    for other in result["costliest_not_bf16"]:  # (B, kv heads, T, group, S) logit gradients
+        assert other["dtypes"] == ["float32", "bfloat16"] and len(other["lhs"]) == 5 and other["lhs"][2] in other["rhs"]
+    bf16 = sum(d["flops"] for d in result["by_dtype"] if d["dtypes"] == ["bfloat16", "bfloat16"])
+    assert bf16 / result["matmul_flops"] == pytest.approx(result["bf16_share"])
+
+
+def test_remat_policies_recompute_exactly_the_matmuls_they_do_not_keep():
+    """train.remat_policy, counted from the matmuls the tiny bf16 step executes: keeping every matmul's
+    output recomputes none, keeping the weight matmuls' recomputes the attention ones, keeping nothing
+    recomputes them all."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from matmul_dtypes import matmul_flops, step_jaxpr
+
+    from cronus_jax.model.layers import REMAT_POLICIES
+
+    def executed(policy):
+        return sum(matmul_flops(step_jaxpr("tiny", "post_train", 2, False, "bfloat16", policy)[0].jaxpr)[0].values())
+
+    counts = {policy: executed(policy) for policy in (None,) + REMAT_POLICIES}
+    assert counts["dots_saveable"] == counts[None]
+    assert counts[None] < counts["dots_with_no_batch_dims_saveable"] < counts["nothing_saveable"]
+
+
+def test_matmul_flops_counts_scan_bodies_per_step_and_the_costliest_branch():
+    sys.path.insert(0, str(ROOT / "bench"))
+    import jax
+    import jax.numpy as jnp
+    from matmul_dtypes import matmul_flops
+
+    def f(a, b, x, flag):
+        y = a @ b  # (4, 8) @ (8, 16) in bf16: 2 * 4 * 16 * 8 = 1,024
+        _, ys = jax.lax.scan(lambda c, _: (c, c.astype(jnp.float32) @ x), y, None, length=3)  # 3 x 256
+        z = jax.lax.cond(flag, lambda: y @ b.T, lambda: a)  # (4, 16) @ (16, 8): 1,024 in one branch only
+        return ys, z
+
+    bf16 = jnp.bfloat16
+    closed = jax.make_jaxpr(f)(jnp.ones((4, 8), bf16), jnp.ones((8, 16), bf16), jnp.ones((16, 2)), True)
+    by_dtype, by_shape, while_loops = matmul_flops(closed.jaxpr)
+    assert by_dtype == {("bfloat16", "bfloat16"): 2048.0, ("float32", "float32"): 768.0} and while_loops == 0
+    assert by_shape[("float32", "float32"), (4, 16), (16, 2)] == 768.0
+    loop = jax.make_jaxpr(lambda v: jax.lax.while_loop(lambda c: c[0, 0] < 9, lambda c: c @ c, v))(jnp.ones((2, 2)))
+    assert matmul_flops(loop.jaxpr)[2] == 1  # counted once and reported: its trip count is unknown
 
 
 def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(tmp_path):

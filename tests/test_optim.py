@@ -93,10 +93,12 @@ def test_ema_tracks_the_params():
 
 
 def test_remat_changes_nothing_but_memory(tiny_config):
+    """Every remat setting gives the unrematerialised gradients (what each recomputes:
+    tests/test_bench.py, from the matmuls it executes)."""
     from cronus_jax.model import cronus
+    from cronus_jax.model.layers import REMAT_POLICIES
 
     plain = cronus.CronusVLA(tiny_config)
-    remat = cronus.CronusVLA(tiny_config, remat=True)
     params = cronus.run_once(lambda r: cronus.init_params(plain, r), jax.random.key(0))
     chunk = jax.random.normal(jax.random.key(1), (2, tiny_config.num_frames, tiny_config.llm.width))
     actions = jax.random.uniform(jax.random.key(2), (2, 16, 7))
@@ -104,6 +106,9 @@ def test_remat_changes_nothing_but_memory(tiny_config):
     def grads(model):
         return jax.jit(jax.grad(lambda p: cronus.diffusion_loss(model, p, chunk, actions, jax.random.key(3))))(params)
 
-    for a, b in zip(jax.tree_util.tree_leaves(grads(plain)), jax.tree_util.tree_leaves(grads(remat))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-
+    expected = jax.tree_util.tree_leaves(grads(plain))
+    for remat in (True,) + REMAT_POLICIES[1:]:
+        for a, b in zip(expected, jax.tree_util.tree_leaves(grads(cronus.CronusVLA(tiny_config, remat=remat)))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match=r"remat 'dots'; expected True, False or one of \('nothing_saveable'"):
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, remat="dots"), jax.random.key(0)))

@@ -152,6 +152,8 @@ def test_sigterm_saves_a_restorable_checkpoint(tmp_path):
     (lambda c: c.data.update(batch_size=0), r"data.batch_size=0 must be a positive multiple"),
     (lambda c: c.train.update(precision="fp8"), r"train.precision='fp8'; expected one of"),
     (lambda c: c.train.update(attention="flash"), r"train.attention='flash'; expected one of \('xla', 'cudnn'\)"),
+    (lambda c: c.train.update(remat_policy="everything"),
+     r"train.remat_policy='everything'; expected one of \('nothing_saveable'"),
     (lambda c: c.train.update(attention="cudnn"), r"train.attention='cudnn' needs an NVIDIA GPU"),
     (lambda c: c.train.update(steps=0), r"train.steps=0 must be >= 1"),
     (lambda c: c.init.update(parts=("vision",)), r"init.parts has 'vision'"),

@@ -48,7 +48,7 @@ def last_true_index(mask: jax.Array) -> jax.Array:
 class Backbone(nn.Module):
     config: CronusConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
 

@@ -18,7 +18,7 @@ from cronus_jax.model import diffusion
 from cronus_jax.model.backbone import Backbone
 from cronus_jax.model.config import CronusConfig
 from cronus_jax.model.dit import DIT_KERNELS, DiT
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
 from cronus_jax.model.modulator import Modulator
 
 Params = Any
@@ -30,11 +30,13 @@ class CronusVLA(nn.Module):
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
     one layer per stack in the compiled program; the parameters and the results are the same either way.
     `dit_kernels`: "xla", or "pallas" for the DiT blocks as fused Pallas kernels (`dit_kernels.py`;
-    inference only: fewer, larger kernels for the launch-bound DDIM loop)."""
+    inference only: fewer, larger kernels for the launch-bound DDIM loop).
+    `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
+    `layers.REMAT_POLICIES` names; the gradients are the same either way."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
     dit_kernels: str = "xla"
@@ -45,6 +47,7 @@ class CronusVLA(nn.Module):
             raise ValueError(f"attention_impl {self.attention_impl!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
         if self.dit_kernels not in DIT_KERNELS:
             raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
+        check_remat(self.remat)
         self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
         self.dit = DiT(c.decoder, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.dit_kernels,

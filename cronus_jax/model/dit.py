@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from cronus_jax.model import dit_kernels
 from cronus_jax.model.config import DecoderConfig
-from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init, run_layers
+from cronus_jax.model.layers import Dtype, Mlp, MultiHeadAttention, dense_init, rematerialized, run_layers
 
 xavier = nn.initializers.xavier_uniform()
 
@@ -71,7 +71,7 @@ class DiT(nn.Module):
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
     kernels: str = "xla"
@@ -88,7 +88,7 @@ class DiT(nn.Module):
         x = jnp.concatenate([step[:, None], actions], axis=1)
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
-        block = nn.remat(DiTBlock) if self.remat else DiTBlock
+        block = rematerialized(DiTBlock, self.remat)
         blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
         if self.kernels == "pallas" and not self.is_initializing():
             params = self.variables["params"]

@@ -14,6 +14,27 @@ dense_init = nn.initializers.truncated_normal(stddev=0.02)
 
 ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
 
+# What a rematerialised layer keeps for the backward pass, as names in `jax.checkpoint_policies`:
+# "nothing_saveable" (what `remat=True` means) recomputes the whole layer; "dots_with_no_batch_dims_saveable"
+# keeps its weight matmuls' outputs and recomputes norms, activations and attention; "dots_saveable" also
+# keeps the attention matmuls'.
+REMAT_POLICIES = ("nothing_saveable", "dots_with_no_batch_dims_saveable", "dots_saveable")
+
+
+def check_remat(remat: bool | str) -> None:
+    if not isinstance(remat, bool) and remat not in REMAT_POLICIES:
+        raise ValueError(f"remat {remat!r}; expected True, False or one of {REMAT_POLICIES}.")
+
+
+def rematerialized(layer: type[nn.Module], remat: bool | str) -> type[nn.Module]:
+    """`layer`, or with `remat` (True, or a name in REMAT_POLICIES) the same layer recomputed in the backward
+    pass instead of kept in memory."""
+    check_remat(remat)
+    if remat is False:
+        return layer
+    policy = None if remat in (True, "nothing_saveable") else getattr(jax.checkpoint_policies, remat)
+    return nn.remat(layer, policy=policy)
+
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | None = None,
               is_causal: bool = False, implementation: str = "xla") -> jax.Array:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import LLMConfig
-from cronus_jax.model.layers import Dtype, attention, dense_init, run_layers
+from cronus_jax.model.layers import Dtype, attention, dense_init, rematerialized, run_layers
 
 
 class RMSNorm(nn.Module):
@@ -75,14 +75,14 @@ class CausalLM(nn.Module):
 
     config: LLMConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
 
     def setup(self):
         c = self.config
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
-        layer = nn.remat(DecoderLayer) if self.remat else DecoderLayer
+        layer = rematerialized(DecoderLayer, self.remat)
         self.layers = [layer(c, self.dtype, self.attention_impl, name=f"layers_{i}") for i in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
         if not c.tie_embeddings:

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import ViTConfig
-from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init, run_layers
+from cronus_jax.model.layers import Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init, rematerialized, run_layers
 
 
 class ViTBlock(nn.Module):
@@ -63,7 +63,7 @@ class ViT(nn.Module):
 
     config: ViTConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
 
@@ -90,7 +90,7 @@ class ViT(nn.Module):
             prefix = jnp.concatenate(prefix, axis=1).astype(x.dtype)
             x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
 
-        block = nn.remat(ViTBlock) if self.remat else ViTBlock
+        block = rematerialized(ViTBlock, self.remat)
         blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
         scan = self.scan_layers and not self.is_initializing()
         split = c.feature_block % c.depth + 1
@@ -109,7 +109,7 @@ class FusedFeaturizer(nn.Module):
     dino: ViTConfig
     siglip: ViTConfig
     dtype: Dtype = jnp.float32
-    remat: bool = False
+    remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
 

@@ -62,6 +62,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.train.steps = steps
     c.train.precision = "bfloat16"
     c.train.remat = False
+    # With remat: what each layer keeps for the backward pass (cronus_jax.model.layers.REMAT_POLICIES).
+    c.train.remat_policy = "nothing_saveable"
     # Each layer stack as one lax.scan: the same parameters and results, one layer per stack in the program.
     c.train.scan_layers = False
     c.train.attention = "xla"  # or "cudnn": cuDNN's fused attention on NVIDIA GPUs (bf16)

@@ -19,7 +19,7 @@ import numpy as np
 
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES
 from cronus_jax.train import checkpoint, optim, sharding
 from cronus_jax.train.state import STAGES, TrainState, init_state, train_step
 
@@ -62,6 +62,8 @@ def plan(config: Any, devices=None) -> Plan:
         raise ConfigError(f"data.batch_size={batch} must be a positive multiple of the {devices} devices.")
     if config.train.attention not in ATTENTION_IMPLEMENTATIONS:
         raise ConfigError(f"train.attention={config.train.attention!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+    if config.train.remat_policy not in REMAT_POLICIES:
+        raise ConfigError(f"train.remat_policy={config.train.remat_policy!r}; expected one of {REMAT_POLICIES}.")
     if config.train.attention == "cudnn" and (jax.default_backend() != "gpu" or config.train.precision == "float32"):
         raise ConfigError("train.attention='cudnn' needs an NVIDIA GPU and train.precision=bfloat16; use 'xla'.")
     for key in ("log_every", "checkpoint_every", "keep_last"):
@@ -195,7 +197,7 @@ class Setup:
 def setup(config: Any, devices=None) -> Setup:
     p = plan(config, devices)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
-    model = cronus.CronusVLA(p.model_config, p.dtype, remat=bool(config.train.remat),
+    model = cronus.CronusVLA(p.model_config, p.dtype, remat=config.train.remat_policy if config.train.remat else False,
                              attention_impl=config.train.attention, scan_layers=bool(config.train.scan_layers))
     tx, schedule = optim.make_optimizer(config.optim, p.steps, cronus.abstract_params(model))
     ema_decay = config.optim.ema_decay
