@@ -125,8 +125,8 @@ def main() -> None:
               "by_dtype": [{"dtypes": list(d), "flops": f} for d, f in by_dtype.most_common()],
               "costliest_not_bf16": others}
     remat = f", remat {args.remat_policy}" if args.remat_policy else ""
-    print(f"{args.variant} {args.stage}{remat}, per-device batch {args.batch}: {total / 1e12:.3f} TFLOP of matmuls per step "
-          f"(analytic count {analytic / 1e12:.3f}, ratio {analytic / total:.3f})")
+    print(f"{args.variant} {args.stage}{remat}, per-device batch {args.batch}: {total / 1e12:.3f} TFLOP of matmuls "
+          f"per step (analytic count {analytic / 1e12:.3f}, ratio {analytic / total:.3f})")
     for d, f in by_dtype.most_common():
         print(f"  {d[0]:>9} x {d[1]:<9} {f / 1e12:9.3f} TFLOP {f / total:7.1%}")
     for o in others:
