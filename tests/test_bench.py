@@ -145,6 +145,41 @@ def test_remat_policies_recompute_exactly_the_matmuls_they_do_not_keep():
     assert counts[None] < counts["dots_with_no_batch_dims_saveable"] < counts["nothing_saveable"]
 
 
+def test_train_memory_bench_counts_state_and_residuals_and_remat_keeps_fewer():
+    """bench/train_memory.py at tiny: the state is the weights plus two AdamW moments in float32, and full remat
+    keeps fewer residuals for the backward pass than none."""
+    result = run_bench("train_memory.py", "--variant", "tiny", "--batches", "2",
+                       "--policies", "none", "nothing_saveable")
+    plain, remat = result["rows"]
+    assert (plain["remat_policy"], remat["remat_policy"]) == (None, "nothing_saveable")
+    assert plain["state_gib"] == remat["state_gib"] and 0 < remat["residual_gib"] < plain["residual_gib"]
+    assert plain["lower_bound_gib"] == pytest.approx(plain["state_gib"] + plain["residual_gib"])
+    import jax
+
+    from cronus_jax.model import cronus
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+
+    model = cronus.CronusVLA(CronusConfig.from_dict(model_preset("tiny")))
+    weights = sum(x.size for x in jax.tree_util.tree_leaves(cronus.abstract_params(model)))
+    assert plain["state_gib"] * 2**30 == pytest.approx(3 * 4 * weights, rel=0.01)  # + step, rng and counters
+
+
+def test_residuals_are_read_from_jax_with_their_bytes():
+    """bench/train_memory.residuals on a hand-sized function: sin(x @ w) keeps cos(x @ w), 4 x 8 float32 and
+    16 x 8 bfloat16 in two calls; the arguments are not counted."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import jax.numpy as jnp
+    from train_memory import residuals
+
+    def f(w, x):
+        return jnp.sum(jnp.sin(x @ w))
+
+    assert [size for size, _ in residuals(f, jnp.ones((3, 8)), jnp.ones((4, 3)))] == [4 * 8 * 4]
+    bf16 = jnp.bfloat16
+    assert [size for size, _ in residuals(f, jnp.ones((3, 8), bf16), jnp.ones((16, 3), bf16))] == [16 * 8 * 2]
+
+
 def test_matmul_flops_counts_scan_bodies_per_step_and_the_costliest_branch():
     sys.path.insert(0, str(ROOT / "bench"))
     import jax
