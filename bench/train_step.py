@@ -8,9 +8,9 @@ device arrays, at several per-device batch sizes.
 
 Reports the step's compilation time, the median step time, samples/s, the step's matmul FLOPs counted from
 the weights (XLA's count beside it), MFU against the measured bf16 matmul rate (and against the card's
-nominal dense bf16 peak, if given with --peak-tflops), peak memory as measured (GPU) and as XLA's buffer
-assignment plans it for the compiled step (any backend, before it runs; `--remat --remat-policy` trades it
-for recomputation).
+nominal dense bf16 peak, if given with --peak-tflops), and memory: the measured peak (GPU) beside what XLA's
+buffer assignment plans for the compiled step before it runs (on the CPU that plan does not show what remat
+saves; `bench/train_memory.py` counts it). `--remat --remat-policy` trades memory for recomputation.
 The last line printed is the whole result as one JSON object.
 """
 
