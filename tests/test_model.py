@@ -175,6 +175,58 @@ def test_scanned_layers_give_the_unrolled_loss_and_gradients(model, params, prom
                                    err_msg=jax.tree_util.keystr(path))
 
 
+def test_scanned_bf16_layers_stack_their_kernels_in_bf16_and_compute_the_same(tiny_config):
+    """Under scan_layers the backward keeps the stacked weights; run_layers stacks the matmul kernels in the
+    compute dtype, which each Dense casts them to anyway. Against a scan over the float32 stack: the same
+    loss and gradients, bit for bit, and under remat the kept kernels are bf16, half the bytes."""
+    import contextlib
+    import io
+
+    import flax.linen as nn
+    import jax.ad_checkpoint
+
+    from cronus_jax.model.layers import rematerialized, run_layers
+    from cronus_jax.model.vision import ViTBlock
+
+    c, bf16 = tiny_config.siglip, jnp.bfloat16
+    block = rematerialized(ViTBlock, True)
+
+    class Stack(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            blocks = [block(c, bf16, "xla", name=f"blocks_{i}") for i in range(3)]
+            return run_layers(blocks, x, scan=not self.is_initializing())
+
+    def float32_stack_scan(params, x):  # the scan as it was: every leaf stacked as stored
+        stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *params["params"].values())
+        template = block(c, bf16, "xla")
+        return jax.lax.scan(lambda h, p: (template.apply({"params": p}, h), None), x, stacked)[0]
+
+    x = jax.random.normal(jax.random.key(0), (2, 17, c.width), bf16)
+    params = Stack().init(jax.random.key(1), x)
+    assert {str(k.dtype) for k in jax.tree_util.tree_leaves(params)} == {"float32"}
+
+    def loss(forward):
+        return jax.jit(jax.value_and_grad(lambda p: jnp.sum(forward(p, x).astype(jnp.float32) ** 2)))
+
+    value, grads = loss(Stack().apply)(params)
+    ref_value, ref_grads = loss(float32_stack_scan)(params)
+    np.testing.assert_array_equal(np.asarray(value), np.asarray(ref_value))
+    for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(ref_grads)):
+        assert a.dtype == b.dtype == jnp.float32
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    def kept(forward):
+        printed = io.StringIO()
+        with contextlib.redirect_stdout(printed):
+            jax.ad_checkpoint.print_saved_residuals(lambda p: jnp.sum(forward(p, x).astype(jnp.float32)), params)
+        return printed.getvalue()
+
+    qkv = f"[3,{c.width},{3 * c.width}]"  # the stacked fused-qkv kernel
+    assert f"bf16{qkv}" in kept(Stack().apply) and f"f32{qkv}" not in kept(Stack().apply)
+    assert f"f32{qkv}" in kept(float32_stack_scan)
+
+
 def test_decoder_output_depends_on_past_frames(model, params, prompt, images):
     ids, mask = prompt
     chunk_fn = jax.jit(lambda p, x: cronus.frame_features(model, p, x, ids, mask))

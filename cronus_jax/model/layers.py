@@ -65,8 +65,17 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
         for layer in layers:
             x = layer(x, *args)
         return x
-    stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *[layer.variables["params"] for layer in layers])
     template = layers[0].clone(parent=None)  # unbound: applied to each layer's slice of `stacked`
+    compute_dtype = getattr(template, "dtype", None)
+
+    def stack(path, *leaves):
+        # Matmul kernels are stacked in the compute dtype, to which each layer's Dense casts them anyway: the
+        # backward pass keeps the stack, and in bf16 it takes half the memory (BENCHMARKS.md).
+        if compute_dtype is not None and getattr(path[-1], "key", None) == "kernel":
+            leaves = [leaf.astype(compute_dtype) for leaf in leaves]
+        return jnp.stack(leaves)
+
+    stacked = jax.tree_util.tree_map_with_path(stack, *[layer.variables["params"] for layer in layers])
 
     def body(h: jax.Array, params: Any) -> tuple[jax.Array, None]:
         return template.apply({"params": params}, h, *args), None
