@@ -35,8 +35,8 @@ job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
-# Batches from bench/train_memory.py's count (BENCHMARKS.md): full remat keeps 5-8 GiB of residuals at
-# batches 16-64 beside 16.8 GiB of state; keeping the weight matmuls' outputs, 12 GiB at 16 and 19 GiB at 32.
+# Batches from bench/train_memory.py's count (BENCHMARKS.md): full remat keeps 3-6 GiB of residuals at
+# batches 16-64 beside 16.8 GiB of state; keeping the weight matmuls' outputs, 10 GiB at 16 and 17 GiB at 32.
 job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 64 --scan-layers --remat --out {out}"
 # Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
 job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
