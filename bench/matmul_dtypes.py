@@ -29,12 +29,9 @@ from jax.extend import core as jax_core
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_step import analytic_train_flops, synthetic_batch  # noqa: E402
+from train_step import abstract_step, analytic_train_flops, bench_config  # noqa: E402
 
-from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import REMAT_POLICIES  # noqa: E402
-from cronus_jax.train.config import base_config  # noqa: E402
-from cronus_jax.train.loop import setup  # noqa: E402
 
 
 def _dot_flops(eqn) -> float:
@@ -82,18 +79,9 @@ def matmul_flops(jaxpr, times: float = 1.0) -> tuple[Counter, Counter, int]:
 
 def step_jaxpr(variant: str, stage: str, batch: int, scan_layers: bool, precision: str, remat_policy: str | None):
     """The jitted training step of `bench/train_step.py` (one device), traced on abstract values."""
-    config = base_config(stage, variant)
-    if stage == "pretrain":
-        config.model.num_past_frames = 0
-    config.data.batch_size = batch
-    config.train.scan_layers = scan_layers
+    config = bench_config(variant, stage, batch, scan_layers, remat_policy)
     config.train.precision = precision
-    config.train.remat = remat_policy is not None
-    config.train.remat_policy = remat_policy or config.train.remat_policy
-    s = setup(config, devices=jax.devices()[:1])
-    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
-    state = jax.eval_shape(s.make_state, params)
-    data = jax.eval_shape(lambda: synthetic_batch(stage, s.plan.model_config, batch))
+    s, params, state, data = abstract_step(config)
     return jax.make_jaxpr(s.step_fn)(state, data), params, s.plan.model_config
 
 

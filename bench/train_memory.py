@@ -29,12 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from train_step import synthetic_batch  # noqa: E402
+from train_step import abstract_step, bench_config  # noqa: E402
 
-from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import REMAT_POLICIES  # noqa: E402
-from cronus_jax.train.config import base_config  # noqa: E402
-from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.state import loss_and_metrics  # noqa: E402
 
 GIB = 2**30
@@ -65,17 +62,7 @@ def residuals(f, *args) -> list[tuple[int, str]]:
 
 def step_memory(variant: str, stage: str, batch: int, scan_layers: bool, policy: str | None) -> dict:
     """The state's and the residuals' bytes of `bench/train_step.py`'s step (one device)."""
-    config = base_config(stage, variant)
-    if stage == "pretrain":
-        config.model.num_past_frames = 0
-    config.data.batch_size = batch
-    config.train.scan_layers = scan_layers
-    config.train.remat = policy is not None
-    config.train.remat_policy = policy or config.train.remat_policy
-    s = setup(config, devices=jax.devices()[:1])
-    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
-    state = jax.eval_shape(s.make_state, params)
-    data = jax.eval_shape(lambda: synthetic_batch(stage, s.plan.model_config, batch))
+    s, params, state, data = abstract_step(bench_config(variant, stage, batch, scan_layers, policy))
     kept = residuals(lambda p, d: loss_and_metrics(s.model, stage, p, d, jax.random.key(0))[0], params, data)
     by_source = Counter()
     for size, source in kept:

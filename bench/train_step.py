@@ -59,6 +59,29 @@ def compiled_memory_gib(memory) -> float | None:
     return (held - memory.alias_size_in_bytes) / 2**30
 
 
+def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_policy: str | None):
+    """The training config this bench and the counting benches run: `batch` samples in all, each layer
+    rematerialised keeping what `remat_policy` names, or no remat if it is None."""
+    config = base_config(stage, variant)
+    if stage == "pretrain":
+        config.model.num_past_frames = 0
+    config.data.batch_size = batch
+    config.train.scan_layers = scan_layers
+    config.train.remat = remat_policy is not None
+    config.train.remat_policy = remat_policy or config.train.remat_policy
+    return config
+
+
+def abstract_step(config):
+    """`setup(config)` on one device, with its params, train state and a synthetic batch as abstract values:
+    what the counting benches trace, with nothing allocated."""
+    s = setup(config, devices=jax.devices()[:1])
+    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
+    state = jax.eval_shape(s.make_state, params)
+    data = jax.eval_shape(lambda: synthetic_batch(config.stage, s.plan.model_config, config.data.batch_size))
+    return s, params, state, data
+
+
 def synthetic_batch(stage: str, model, batch: int):
     """Random device arrays in the layout of cronus.PostTrainBatch / PretrainBatch."""
     s, t = model.image_size, TEXT_TOKENS
@@ -93,13 +116,8 @@ def main() -> None:
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for batch in args.batches:
-        config = base_config(args.stage, args.variant)
-        if args.stage == "pretrain":
-            config.model.num_past_frames = 0
-        config.data.batch_size = batch * jax.device_count()
-        config.train.remat = args.remat
-        config.train.remat_policy = args.remat_policy
-        config.train.scan_layers = args.scan_layers
+        config = bench_config(args.variant, args.stage, batch * jax.device_count(), args.scan_layers,
+                              args.remat_policy if args.remat else None)
         config.train.attention = args.attention
         if args.depth is not None:
             for stack in ("siglip", "dino", "llm", "decoder"):
