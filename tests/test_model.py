@@ -223,7 +223,8 @@ def test_scanned_bf16_layers_stack_their_kernels_in_bf16_and_compute_the_same(ti
         return printed.getvalue()
 
     qkv = f"[3,{c.width},{3 * c.width}]"  # the stacked fused-qkv kernel
-    assert f"bf16{qkv}" in kept(Stack().apply) and f"f32{qkv}" not in kept(Stack().apply)
+    kept_by_run_layers = kept(Stack().apply)
+    assert f"bf16{qkv}" in kept_by_run_layers and f"f32{qkv}" not in kept_by_run_layers
     assert f"f32{qkv}" in kept(float32_stack_scan)
 
 
