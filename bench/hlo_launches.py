@@ -22,7 +22,7 @@ _COMPUTATION = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s*\(")
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%[\w.\-]+\s*=\s*")
 
 
-def _opcode_and_rest(line: str) -> tuple[str, str] | None:
+def opcode_and_rest(line: str) -> tuple[str, str] | None:
     """'  %x = (s32[], f32[2]{0}) while(%t), body=...' -> ('while', '(%t), body=...')."""
     match = _INSTRUCTION.match(line)
     if not match:
@@ -57,7 +57,7 @@ def parse_computations(hlo_text: str) -> tuple[str, dict[str, list[tuple[str, st
         elif line.startswith("}"):
             current = None
         elif current is not None:
-            parsed = _opcode_and_rest(line)
+            parsed = opcode_and_rest(line)
             if parsed:
                 computations[current].append(parsed)
     if entry is None:
@@ -77,7 +77,7 @@ def _branches(rest: str) -> list[str]:
     return [b for b in (_attribute(rest, "true_computation"), _attribute(rest, "false_computation")) if b]
 
 
-def _kind(opcode: str, rest: str) -> str:
+def operation_kind(opcode: str, rest: str) -> str:
     """A label for the breakdown: the custom call's target, or the fusion's kind where XLA names one."""
     if opcode == "custom-call":
         target = re.search(r'custom_call_target="([^"]+)"', rest)
@@ -109,7 +109,7 @@ def executed_operations(hlo_text: str) -> dict:
             elif opcode == "call":
                 visit(_attribute(rest, "to_apply"), times)
             elif opcode not in BOOKKEEPING:
-                by_kind[_kind(opcode, rest)] += times
+                by_kind[operation_kind(opcode, rest)] += times
 
     def count_once(name: str) -> int:
         return sum(opcode not in BOOKKEEPING for opcode, _ in computations[name])

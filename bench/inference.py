@@ -38,6 +38,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
+from profile_trace import print_profile, profile  # noqa: E402
 from spread import spread  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
@@ -174,7 +175,7 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int) ->
 
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
-                  attention: str = "xla", dit_kernels: str = "xla") -> list[dict]:
+                  attention: str = "xla", dit_kernels: str = "xla", profile_steps: int = 0) -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
     model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels)
     start = time.perf_counter()
@@ -221,6 +222,13 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "peak_memory_gib": peak_memory_gib()})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters))
+        if profile_steps:
+            try:  # a profiler that cannot trace here (no CUPTI access, say) costs the profile, not the row
+                rows[-1]["profile"] = profile(lambda: run(params, images, ids, mask, jax.random.key(3)),
+                                              compiled.as_text(), profile_steps)
+                print_profile(rows[-1]["profile"])
+            except Exception as error:  # noqa: BLE001
+                rows[-1]["profile_error"] = f"{type(error).__name__}: {error}"[:500]
         print(json.dumps(rows[-1]), flush=True)
     del params
     return rows
@@ -236,15 +244,19 @@ def main() -> None:
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
                         help="pallas: the DiT blocks as fused Pallas kernels (cronus_jax/model/dit_kernels.py)")
+    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
+                        help="also trace this many steps and split their device time by model part and kernel kind")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    if args.profile < 0:
+        parser.error(f"--profile must be a number of steps >= 0, got {args.profile}")
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention,
-                              args.dit_kernels)
+                              args.dit_kernels, args.profile)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

@@ -36,7 +36,7 @@ def _positive(value) -> bool:
 
 
 def test_inference_bench_reports_latency_floors_and_flops():
-    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3")
+    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3", "--profile", "2")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
     rows = result["rows"]
     assert [(r["variant"], r["batch"]) for r in rows] == [("tiny", 1), ("tiny", 2)]
@@ -48,6 +48,18 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
         assert r["operations"] >= sum(r["operations_by_kind"].values()) > 0
         assert r["us_per_operation"] == pytest.approx(1e3 * r["median_ms"] / r["operations"])
+        # The profile's thunks are the compiled program's: each is found in its HLO and named by model part,
+        # nearly as many as the count read from that HLO (which adds a kernel per loop condition), the DiT's
+        # once per DDIM step and block at least.
+        profile = r["profile"]
+        assert profile["steps"] == 2 and profile["unmatched_kernels"] == 0
+        assert 0.8 * r["operations"] < profile["kernels"] <= r["operations"]
+        assert {"dino", "siglip", "llm", "dit"} <= set(profile["by_part"])
+        assert profile["by_part"]["dit"]["kernels"] >= 10 * 2  # sample steps x the tiny DiT's depth
+        assert sum(p["kernels"] for p in profile["by_part"].values()) == pytest.approx(profile["kernels"])
+        assert sum(p["ms"] for p in profile["by_part"].values()) == pytest.approx(profile["kernel_ms"])
+        assert 0 < profile["busy_ms"] <= profile["wall_ms"]
+        assert profile["idle_ms"] == pytest.approx(profile["wall_ms"] - profile["busy_ms"])
     # Twice the batch is twice the arithmetic of one step; the weights read stay the same. XLA counts the
     # DDIM loop's body once, so the counted FLOPs exceed its figure.
     assert all(r["flops"] > r["xla_flops"] for r in rows)
@@ -68,6 +80,72 @@ def test_spread_gives_nearest_rank_percentiles_for_any_number_of_timings():
     assert spread([0.5], 1e3) == (500.0, 500.0, 500.0)
     times = list(np.random.default_rng(0).permutation(np.arange(1.0, 21.0)))
     assert spread(times) == (10.5, 3.0, 18.0)
+
+
+_PROFILED_HLO = """HloModule jit_step, entry_computation_layout={()->f32[8]{0}}
+
+%fused_computation (p0: f32[8]) -> f32[8] {
+  %p0 = f32[8]{0} parameter(0)
+  ROOT %add.3 = f32[8]{0} add(%p0, %p0), metadata={op_name="jit(step)/features/vision/dino/blocks_0/add"}
+}
+
+ENTRY %main.9 (x: f32[8]) -> f32[8] {
+  %x = f32[8]{0} parameter(0)
+  %fusion.1 = f32[8]{0} fusion(%x), kind=kLoop, calls=%fused_computation, metadata={op_name="jit(step)/add"}
+  ROOT %custom-call.2 = f32[8]{0} custom-call(%fusion.1), custom_call_target="__cublas$gemm", \
+metadata={op_name="jit(step)/features/llm/layers_0/mlp/dot_general"}
+}
+"""
+
+
+def _gpu_like_trace() -> dict:
+    """The layout of a GPU profile: host launches also tagged with their HLO op, kernels on two compute
+    streams of the device, and a derived 'XLA Ops' line repeating them; one kernel of another program."""
+    def meta(pid, name, tid=None):
+        event = {"ph": "M", "pid": pid, "name": "thread_name" if tid is not None else "process_name",
+                 "args": {"name": name}}
+        return event if tid is None else {**event, "tid": tid}
+
+    def op(pid, tid, ts, dur, hlo_op, module="jit_step"):
+        return {"ph": "X", "pid": pid, "tid": tid, "ts": ts, "dur": dur, "name": f"kernel_{hlo_op}",
+                "args": {"hlo_op": hlo_op, "hlo_module": module}}
+
+    return {"traceEvents": [
+        meta(1, "/host:CPU"), meta(2, "/device:GPU:0 (NVIDIA H100)"), meta(2, "Stream #7(Compute)", 10),
+        meta(2, "Stream #8(Compute)", 12), meta(2, "XLA Ops", 11),
+        op(1, 5, 0, 2, "fusion.1"), op(2, 11, 0, 10, "fusion.1"),
+        # step 1: fusion 0-10, gemm 15-20; step 2: fusion 40-50 beside a gemm 45-55 on the other stream
+        op(2, 10, 0, 10, "fusion.1"), op(2, 10, 15, 5, "custom-call.2"),
+        op(2, 10, 40, 10, "fusion.1"), op(2, 12, 45, 10, "custom-call.2"),
+        op(2, 10, 60, 100, "fusion.1", module="jit_other")]}
+
+
+def test_profile_splits_device_time_by_model_part_kind_and_idle():
+    """bench/profile_trace.py on a trace laid out as the GPU writes it: only the device's stream kernels of
+    the profiled program count, overlapping kernels are busy once, a fusion whose own path is a bare add
+    takes its fused computation's model part, and the idle time is the wall time not covered by kernels."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from profile_trace import device_operations, instruction_index, module_name, summarize
+
+    index = instruction_index(_PROFILED_HLO)
+    assert index["fusion.1"] == ("fusion", "jit(step)/features/vision/dino/blocks_0/add")
+    assert index["custom-call.2"] == ("custom-call:__cublas$gemm", "jit(step)/features/llm/layers_0/mlp/dot_general")
+    operations = device_operations(_gpu_like_trace(), module_name(_PROFILED_HLO))
+    assert [(op["hlo_op"], op["start_us"]) for op in operations] == [
+        ("fusion.1", 0), ("custom-call.2", 15), ("fusion.1", 40), ("custom-call.2", 45)]
+    summary = summarize(operations, index, steps=2, wall_s=100e-6)
+    assert summary["kernels"] == 2 and summary["unmatched_kernels"] == 0
+    assert summary["kernel_ms"] == pytest.approx(35e-3 / 2) and summary["busy_ms"] == pytest.approx(30e-3 / 2)
+    assert summary["wall_ms"] == pytest.approx(0.05) and summary["idle_ms"] == pytest.approx(0.05 - 0.015)
+    assert summary["by_part"] == {"dino": {"kernels": 1, "ms": pytest.approx(0.01), "us_per_kernel": 10},
+                                  "llm": {"kernels": 1, "ms": pytest.approx(0.0075), "us_per_kernel": 7.5}}
+    assert list(summary["by_kind"]) == ["fusion", "custom-call:__cublas$gemm"]
+    assert summary["top_ops"][0] == {"hlo_op": "fusion.1", "kind": "fusion", "part": "dino", "kernels": 1,
+                                     "ms": pytest.approx(0.01)}
+    with pytest.raises(ValueError, match="no device operations of module 'jit_absent'.*jit_other"):
+        device_operations(_gpu_like_trace(), "jit_absent")
+    with pytest.raises(ValueError, match="HloModule"):
+        module_name("ENTRY %main () -> f32[] {}")
 
 
 def test_executed_operations_count_loop_bodies_per_iteration():
