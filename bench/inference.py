@@ -3,6 +3,7 @@ guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the 
 
     python bench/inference.py --variants qwen05b llama7b --batches 1 8 64 --out results.json
     python bench/inference.py --variants tiny --batches 1 --iters 3        # CPU smoke run
+    python bench/inference.py --variants qwen05b --batches 1 --profile 5   # where the step's time goes
 
 The last line printed is the whole result as one JSON object.
 
@@ -11,7 +12,9 @@ matmul FLOPs counted from the weights (XLA's own count beside it), peak device m
 measured copy bandwidth and bf16 matmul rate, from which the floors max(weight bytes read / bandwidth,
 FLOPs / matmul rate) follow (the DiT's weights are read once per DDIM step); and the device operations one
 step executes (on the GPU, kernel launches), read from the compiled program, with the step time per
-operation. Needs only jax and flax (no TensorFlow, no ml_collections), so it runs on the GPU image as it is.
+operation. `--profile N` also traces N steps and splits their device time by model part, kernel kind and
+the device's idle time between kernels (bench/profile_trace.py). Needs only jax and flax (no TensorFlow,
+no ml_collections), so it runs on the GPU image as it is.
 """
 
 from __future__ import annotations
