@@ -18,7 +18,7 @@ from collections import Counter
 BOOKKEEPING = frozenset({"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "while", "conditional",
                          "call", "after-all", "opt-barrier", "add-dependency", "partition-id", "replica-id"})
 
-_COMPUTATION = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s*\(")
+COMPUTATION_HEADER = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s*\(")
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%[\w.\-]+\s*=\s*")
 
 
@@ -48,7 +48,7 @@ def parse_computations(hlo_text: str) -> tuple[str, dict[str, list[tuple[str, st
     computations: dict[str, list[tuple[str, str]]] = {}
     entry, current = None, None
     for line in hlo_text.splitlines():
-        header = _COMPUTATION.match(line)
+        header = COMPUTATION_HEADER.match(line)
         if header and line.rstrip().endswith("{"):
             current = header.group(2)
             computations[current] = []

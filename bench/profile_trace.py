@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 
-from hlo_launches import opcode_and_rest, operation_kind
+from hlo_launches import COMPUTATION_HEADER, opcode_and_rest, operation_kind
 
 # (part, a piece of the JAX source path that marks it), first match wins: flax module names of the model.
 PARTS = (("dino", "/vision/dino"), ("siglip", "/vision/siglip"), ("projector", "/projector"), ("llm", "/llm"),
@@ -31,7 +31,6 @@ PARTS = (("dino", "/vision/dino"), ("siglip", "/vision/siglip"), ("projector", "
 
 _NAME = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
-_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%([\w.\-]+)\s*\(")
 _CALLS = re.compile(r"\bcalls=%([\w.\-]+)")
 # Control flow whose trace event spans the kernels it runs: not a kernel itself.
 CONTAINERS = frozenset({"while", "conditional", "call"})
@@ -51,9 +50,9 @@ def instruction_index(hlo_text: str) -> dict[str, tuple[str, str]]:
     index, computation_paths, calls = {}, defaultdict(list), {}
     computation = None
     for line in hlo_text.splitlines():
-        header = _COMPUTATION.match(line)
+        header = COMPUTATION_HEADER.match(line)
         if header and line.rstrip().endswith("{"):
-            computation = header.group(1)
+            computation = header.group(2)
             continue
         name, parsed = _NAME.match(line), opcode_and_rest(line)
         if name and parsed:
