@@ -37,10 +37,10 @@ job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
 # Batches from bench/train_memory.py's count (BENCHMARKS.md): full remat keeps 3-6 GiB of residuals at
 # batches 16-64 beside 16.8 GiB of state; keeping the weight matmuls' outputs, 10 GiB at 16 and 17 GiB at 32.
-job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 64 --scan-layers --remat --out {out}"
+job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 64 --scan-layers --remat --profile 2 --out {out}"
 # Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
-job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
-job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --out {out}"
+job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --profile 2 --out {out}"
+job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --profile 2 --out {out}"
 job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 job inf_graphs  110 "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --parts --profile 5 --out {out}"

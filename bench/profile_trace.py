@@ -75,6 +75,14 @@ def part_of(op_name: str) -> str:
     return next((part for part, marker in PARTS if marker in op_name), "other")
 
 
+def phase_of(op_name: str) -> str:
+    """backward (JAX names the transposed, i.e. gradient, ops 'transpose(...)'), forward (a model part's
+    other ops), or other (the optimizer, the sampler's and the ensemble's glue)."""
+    if "transpose(" in op_name:
+        return "backward"
+    return "forward" if part_of(op_name) != "other" else "other"
+
+
 def device_operations(trace: dict, module: str) -> list[dict]:
     """The trace's device operations of `module`: kernels on the GPU's stream lines where the trace has a
     device (its derived 'XLA Ops' lines would count each one twice), else the host's thunks (CPU)."""
@@ -111,15 +119,17 @@ def busy_us(operations: Iterable[dict]) -> float:
 
 def summarize(operations: list[dict], index: dict[str, tuple[str, str]], steps: int, wall_s: float,
               top: int = 12) -> dict:
-    """Per step: wall, kernel and busy time, idle, and the kernels and their time by part, by kind and by
-    instruction (the `top` costliest)."""
+    """Per step: wall, kernel and busy time, idle, and the kernels and their time by part, by phase
+    (forward, backward, other), by kind and by instruction (the `top` costliest)."""
     by_part: dict = defaultdict(lambda: [0, 0.0])
     by_kind: dict = defaultdict(lambda: [0, 0.0])
     by_op: dict = defaultdict(lambda: [0, 0.0])
+    by_phase: dict = defaultdict(lambda: [0, 0.0])
     operations = [op for op in operations if index.get(op["hlo_op"], ("",))[0] not in CONTAINERS]
     for op in operations:
         kind, op_name = index.get(op["hlo_op"], ("unknown", ""))
-        for table, key in ((by_part, part_of(op_name)), (by_kind, kind), (by_op, op["hlo_op"])):
+        for table, key in ((by_part, part_of(op_name)), (by_kind, kind), (by_op, op["hlo_op"]),
+                           (by_phase, phase_of(op_name))):
             table[key][0] += 1
             table[key][1] += op["dur_us"]
 
@@ -132,7 +142,7 @@ def summarize(operations: list[dict], index: dict[str, tuple[str, str]], steps: 
     return {"steps": steps, "wall_ms": wall_ms, "kernels": len(operations) / steps,
             "kernel_ms": sum(op["dur_us"] for op in operations) / steps / 1e3, "busy_ms": busy_ms,
             "idle_ms": wall_ms - busy_ms, "unmatched_kernels": sum(op["hlo_op"] not in index for op in operations) / steps,
-            "by_part": rows(by_part), "by_kind": rows(by_kind),
+            "by_part": rows(by_part), "by_phase": rows(by_phase), "by_kind": rows(by_kind),
             "top_ops": [{"hlo_op": name, "kind": index.get(name, ("unknown", ""))[0],
                          "part": part_of(index.get(name, ("", ""))[1]), "kernels": n / steps, "ms": us / steps / 1e3}
                         for name, (n, us) in costly]}
@@ -157,7 +167,8 @@ def print_profile(summary: dict) -> None:
     print(f"# profile over {summary['steps']} steps: {summary['wall_ms']:.2f} ms a step, {summary['kernels']:.0f} "
           f"kernels taking {summary['kernel_ms']:.2f} ms, device busy {summary['busy_ms']:.2f} ms, idle "
           f"{summary['idle_ms']:.2f} ms")
-    for title, table in (("part", summary["by_part"]), ("kind", summary["by_kind"])):
+    for title in ("part", "phase", "kind"):
+        table = summary[f"by_{title}"]
         for key, row in table.items():
             print(f"#   {title} {key:34} {row['kernels']:8.1f} kernels {row['ms']:8.3f} ms "
                   f"{row['us_per_kernel']:8.2f} us each")

@@ -179,7 +179,7 @@ def test_executed_operations_count_loop_bodies_per_iteration():
 
 
 def test_train_step_bench_reports_mfu():
-    result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2")
+    result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2", "--profile", "1")
     (row,) = result["rows"]
     assert (row["variant"], row["stage"], row["per_device_batch"]) == ("tiny", "post_train", 2)
     assert _positive(row["median_s"]) and _positive(row["flops"]) and math.isfinite(row["loss"])
@@ -189,6 +189,11 @@ def test_train_step_bench_reports_mfu():
     # The MFU numerator is counted from the weights; on CPU, XLA's count of the same step (which has no
     # loops to undercount) is the independent check. Elementwise work makes XLA's a little higher.
     assert 0.85 < row["flops"] / row["xla_flops"] < 1.05
+    # The traced step has a forward and a backward through every tower, and the optimizer's work besides.
+    profile = row["profile"]
+    assert profile["unmatched_kernels"] == 0 and set(profile["by_phase"]) == {"forward", "backward", "other"}
+    assert {"dino", "siglip", "llm", "dit"} <= set(profile["by_part"])
+    assert sum(p["kernels"] for p in profile["by_phase"].values()) == pytest.approx(profile["kernels"])
 
 
 def test_matmul_dtypes_bench_finds_the_bf16_step_and_the_flops_mfu_divides_by():
