@@ -84,19 +84,24 @@ def phase_of(op_name: str) -> str:
 
 
 def device_operations(trace: dict, module: str) -> list[dict]:
-    """The trace's device operations of `module`: kernels on the GPU's stream lines where the trace has a
-    device (its derived 'XLA Ops' lines would count each one twice), else the host's thunks (CPU)."""
+    """The trace's device operations of `module`: where the trace has a device, the kernels on its stream
+    lines ('Stream #N'; if none is named so, every line but the derived 'XLA Ops', 'XLA Modules' and the
+    like, which repeat the kernels), else the host's thunks (CPU)."""
     events = trace["traceEvents"]
     names = {(e["pid"], e.get("tid")): e["args"]["name"] for e in events
              if e.get("ph") == "M" and e.get("name") in ("process_name", "thread_name")}
     devices = {pid for (pid, tid), name in names.items() if tid is None and name.startswith("/device:")}
     streams = {key for key, name in names.items() if key[0] in devices and name.startswith("Stream")}
+    derived = {key for key, name in names.items() if key[0] in devices and key[1] is not None
+               and re.search(r"^XLA |Ops$|Modules$|Name Scope|Steps$", name)}
     found = []
     for e in events:
         args = e.get("args") or {}
         if e.get("ph") != "X" or "hlo_op" not in args or not str(args.get("hlo_module", "")).startswith(module):
             continue
-        if devices and (e["pid"] not in devices or (streams and (e["pid"], e.get("tid")) not in streams)):
+        line = (e["pid"], e.get("tid"))
+        on_a_kernel_line = line in streams if streams else line not in derived
+        if devices and (e["pid"] not in devices or not on_a_kernel_line):
             continue
         found.append({"name": e["name"], "hlo_op": args["hlo_op"], "start_us": float(e["ts"]),
                       "dur_us": float(e.get("dur", 0.0))})

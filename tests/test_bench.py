@@ -133,6 +133,11 @@ def test_profile_splits_device_time_by_model_part_kind_and_idle():
     operations = device_operations(_gpu_like_trace(), module_name(_PROFILED_HLO))
     assert [(op["hlo_op"], op["start_us"]) for op in operations] == [
         ("fusion.1", 0), ("custom-call.2", 15), ("fusion.1", 40), ("custom-call.2", 45)]
+    unnamed_streams = _gpu_like_trace()
+    for event in unnamed_streams["traceEvents"]:
+        if event["name"] == "thread_name" and event["args"]["name"].startswith("Stream"):
+            event["args"]["name"] = f"Compute {event['tid']}"
+    assert device_operations(unnamed_streams, "jit_step") == operations
     summary = summarize(operations, index, steps=2, wall_s=100e-6)
     assert summary["kernels"] == 2 and summary["unmatched_kernels"] == 0
     assert summary["kernel_ms"] == pytest.approx(35e-3 / 2) and summary["busy_ms"] == pytest.approx(30e-3 / 2)
