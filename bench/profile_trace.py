@@ -106,7 +106,7 @@ def device_operations(trace: dict, module: str) -> list[dict]:
         found.append({"name": e["name"], "hlo_op": args["hlo_op"], "start_us": float(e["ts"]),
                       "dur_us": float(e.get("dur", 0.0))})
     if not found:
-        modules = sorted({str((e.get("args") or {}).get("hlo_module")) for e in events if "hlo_op" in (e.get("args") or {})})
+        modules = sorted({str(e["args"].get("hlo_module")) for e in events if "hlo_op" in (e.get("args") or {})})
         raise ValueError(f"the trace has no device operations of module {module!r}; it has {modules[:8]}.")
     return found
 
@@ -146,7 +146,8 @@ def summarize(operations: list[dict], index: dict[str, tuple[str, str]], steps: 
     wall_ms, busy_ms = 1e3 * wall_s / steps, busy_us(operations) / steps / 1e3
     return {"steps": steps, "wall_ms": wall_ms, "kernels": len(operations) / steps,
             "kernel_ms": sum(op["dur_us"] for op in operations) / steps / 1e3, "busy_ms": busy_ms,
-            "idle_ms": wall_ms - busy_ms, "unmatched_kernels": sum(op["hlo_op"] not in index for op in operations) / steps,
+            "idle_ms": wall_ms - busy_ms,
+            "unmatched_kernels": sum(op["hlo_op"] not in index for op in operations) / steps,
             "by_part": rows(by_part), "by_phase": rows(by_phase), "by_kind": rows(by_kind),
             "top_ops": [{"hlo_op": name, "kind": index.get(name, ("unknown", ""))[0],
                          "part": part_of(index.get(name, ("", ""))[1]), "kernels": n / steps, "ms": us / steps / 1e3}
