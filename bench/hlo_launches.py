@@ -19,12 +19,13 @@ BOOKKEEPING = frozenset({"parameter", "constant", "tuple", "get-tuple-element", 
                          "call", "after-all", "opt-barrier", "add-dependency", "partition-id", "replica-id"})
 
 COMPUTATION_HEADER = re.compile(r"^(ENTRY\s+)?%([\w.\-]+)\s*\(")
-_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%[\w.\-]+\s*=\s*")
+# An instruction line; group 1 is its name.
+INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s*")
 
 
 def opcode_and_rest(line: str) -> tuple[str, str] | None:
     """'  %x = (s32[], f32[2]{0}) while(%t), body=...' -> ('while', '(%t), body=...')."""
-    match = _INSTRUCTION.match(line)
+    match = INSTRUCTION.match(line)
     if not match:
         return None
     rest = line[match.end():]

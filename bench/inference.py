@@ -41,7 +41,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
-from profile_trace import print_profile, profile  # noqa: E402
+from profile_trace import add_profile_argument, profile_fields  # noqa: E402
 from spread import spread  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
@@ -225,13 +225,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "peak_memory_gib": peak_memory_gib()})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters))
-        if profile_steps:
-            try:  # a profiler that cannot trace here (no CUPTI access, say) costs the profile, not the row
-                rows[-1]["profile"] = profile(lambda: run(params, images, ids, mask, jax.random.key(3)),
-                                              compiled.as_text(), profile_steps)
-                print_profile(rows[-1]["profile"])
-            except Exception as error:  # noqa: BLE001
-                rows[-1]["profile_error"] = f"{type(error).__name__}: {error}"[:500]
+        rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
+                                       compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
     del params
     return rows
@@ -247,12 +242,9 @@ def main() -> None:
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
                         help="pallas: the DiT blocks as fused Pallas kernels (cronus_jax/model/dit_kernels.py)")
-    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
-                        help="also trace this many steps and split their device time by model part and kernel kind")
+    add_profile_argument(parser)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    if args.profile < 0:
-        parser.error(f"--profile must be a number of steps >= 0, got {args.profile}")
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)

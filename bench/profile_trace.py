@@ -11,6 +11,7 @@ kernels, which is what launch overhead and dependency gaps cost.
 
 from __future__ import annotations
 
+import argparse
 import glob
 import gzip
 import json
@@ -23,13 +24,12 @@ from pathlib import Path
 
 import jax
 
-from hlo_launches import COMPUTATION_HEADER, opcode_and_rest, operation_kind
+from hlo_launches import COMPUTATION_HEADER, INSTRUCTION, opcode_and_rest, operation_kind
 
 # (part, a piece of the JAX source path that marks it), first match wins: flax module names of the model.
 PARTS = (("dino", "/vision/dino"), ("siglip", "/vision/siglip"), ("projector", "/projector"), ("llm", "/llm"),
          ("modulator", "/modulator"), ("dit", "/dit"))
 
-_NAME = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 _CALLS = re.compile(r"\bcalls=%([\w.\-]+)")
 # Control flow whose trace event spans the kernels it runs: not a kernel itself.
@@ -54,7 +54,7 @@ def instruction_index(hlo_text: str) -> dict[str, tuple[str, str]]:
         if header and line.rstrip().endswith("{"):
             computation = header.group(2)
             continue
-        name, parsed = _NAME.match(line), opcode_and_rest(line)
+        name, parsed = INSTRUCTION.match(line), opcode_and_rest(line)
         if name and parsed:
             op_name = _OP_NAME.search(line)
             path = op_name.group(1) if op_name else ""
@@ -167,6 +167,31 @@ def profile(call: Callable[[], object], hlo_text: str, steps: int = 5) -> dict:
             trace = json.load(f)
     operations = device_operations(trace, module_name(hlo_text))
     return summarize(operations, instruction_index(hlo_text), steps, wall_s)
+
+
+def add_profile_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--profile", type=_steps, default=0, metavar="STEPS",
+                        help="also trace this many steps and split their device time by model part, phase "
+                             "(forward, backward) and kernel kind")
+
+
+def _steps(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"must be a number of steps >= 0, got {text!r}")
+    return int(text)
+
+
+def profile_fields(call: Callable[[], object], hlo_text: str, steps: int) -> dict:
+    """{"profile": summary} for a bench row, printed as it comes, or {"profile_error": why} where the
+    profiler cannot trace here (no CUPTI access, say): the profile is lost, not the row."""
+    if not steps:
+        return {}
+    try:
+        summary = profile(call, hlo_text, steps)
+    except Exception as error:  # noqa: BLE001
+        return {"profile_error": f"{type(error).__name__}: {error}"[:500]}
+    print_profile(summary)
+    return {"profile": summary}
 
 
 def print_profile(summary: dict) -> None:

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
-from profile_trace import print_profile, profile  # noqa: E402
+from profile_trace import add_profile_argument, profile_fields  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
@@ -113,12 +113,9 @@ def main() -> None:
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--peak-tflops", type=float, default=None)
-    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
-                        help="also trace this many steps and split their device time by part, phase and kernel kind")
+    add_profile_argument(parser)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    if args.profile < 0:
-        parser.error(f"--profile must be a number of steps >= 0, got {args.profile}")
     ceilings = device_ceilings()
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
@@ -162,12 +159,7 @@ def main() -> None:
                "peak_memory_gib": peak_memory_gib(), "compiled_memory_gib": compiled_memory_gib(memory)}
         if args.peak_tflops:
             row["mfu_nominal_peak"] = flops / median / (args.peak_tflops * 1e12)
-        if args.profile:
-            try:  # a profiler that cannot trace here costs the profile, not the row
-                row["profile"] = profile(lambda: step(data), compiled.as_text(), args.profile)
-                print_profile(row["profile"])
-            except Exception as error:  # noqa: BLE001
-                row["profile_error"] = f"{type(error).__name__}: {error}"[:500]
+        row.update(profile_fields(lambda: step(data), compiled.as_text(), args.profile))
         rows.append(row)
         print(json.dumps(row), flush=True)
         del state
