@@ -41,7 +41,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
-from profile_trace import add_profile_argument, profile_fields  # noqa: E402
+from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 from spread import spread  # noqa: E402
 
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
@@ -242,7 +242,7 @@ def main() -> None:
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
                         help="pallas: the DiT blocks as fused Pallas kernels (cronus_jax/model/dit_kernels.py)")
-    add_profile_argument(parser)
+    parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()

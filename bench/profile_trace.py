@@ -169,13 +169,12 @@ def profile(call: Callable[[], object], hlo_text: str, steps: int = 5) -> dict:
     return summarize(operations, instruction_index(hlo_text), steps, wall_s)
 
 
-def add_profile_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--profile", type=_steps, default=0, metavar="STEPS",
-                        help="also trace this many steps and split their device time by model part, phase "
-                             "(forward, backward) and kernel kind")
+PROFILE_HELP = ("also trace this many steps and split their device time by model part, phase (forward, backward) "
+                "and kernel kind")
 
 
-def _steps(text: str) -> int:
+def steps_argument(text: str) -> int:
+    """argparse type of --profile: a number of steps >= 0."""
     if not text.isdigit():
         raise argparse.ArgumentTypeError(f"must be a number of steps >= 0, got {text!r}")
     return int(text)

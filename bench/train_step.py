@@ -31,7 +31,7 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
-from profile_trace import add_profile_argument, profile_fields  # noqa: E402
+from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
@@ -113,7 +113,7 @@ def main() -> None:
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--peak-tflops", type=float, default=None)
-    add_profile_argument(parser)
+    parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
