@@ -51,7 +51,7 @@ flags.DEFINE_enum("execution", "ensemble", ["ensemble", "chunk"], "adaptive ense
 flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the Google robot)")
 flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
 flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
-flags.DEFINE_enum("dit_kernels", "xla", ["xla", "pallas"], "the DiT blocks as XLA ops or fused Pallas kernels (GPU)")
+flags.DEFINE_enum("dit_kernels", "xla", ["xla", "pallas"], "the DiT attentions as XLA ops or Pallas kernels (GPU)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
 FLAGS = flags.FLAGS

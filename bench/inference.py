@@ -58,17 +58,29 @@ def timed(fn, *args, warmup: int = 3, iters: int = 30) -> list[float]:
     return times
 
 
+def back_to_back_seconds(fn, *args, calls: int = 10, groups: int = 7) -> float:
+    """Median seconds per call of `calls` dispatched back to back and waited on once: the device's time for
+    the work, without the host's round trip per call (about 0.1-0.3 ms, which is a third of a 1 GB copy on an
+    H100 and spread the ceilings of two runs on one card by 40%)."""
+    jax.block_until_ready(fn(*args))
+    per_call = []
+    for _ in range(groups):
+        t0 = time.perf_counter()
+        outs = [fn(*args) for _ in range(calls)]
+        jax.block_until_ready(outs)
+        per_call.append((time.perf_counter() - t0) / calls)
+    return statistics.median(per_call)
+
+
 def device_ceilings() -> dict[str, float]:
     """Measured device-to-device bandwidth (bytes read + written) and dense bf16 matmul rate."""
     n = 1 << 28 if jax.default_backend() != "cpu" else 1 << 22
     x = jax.random.normal(jax.random.key(0), (n,), jnp.bfloat16)
-    scale = jax.jit(lambda v: v * jnp.bfloat16(1.5))
-    t = statistics.median(timed(scale, x, iters=20))
+    t = back_to_back_seconds(jax.jit(lambda v: v * jnp.bfloat16(1.5)), x)
     size = 8192 if jax.default_backend() != "cpu" else 1024
     a = jax.random.normal(jax.random.key(1), (size, size), jnp.bfloat16)
     b = jax.random.normal(jax.random.key(2), (size, size), jnp.bfloat16)
-    mm = jax.jit(lambda p, q: p @ q)
-    tm = statistics.median(timed(mm, a, b, iters=20))
+    tm = back_to_back_seconds(jax.jit(lambda p, q: p @ q), a, b)
     return {"bandwidth_bytes_per_s": 2 * n * 2 / t, "bf16_flops_per_s": 2 * size**3 / tm}
 
 
@@ -247,7 +259,7 @@ def main() -> None:
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
-                        help="pallas: the DiT blocks as fused Pallas kernels (cronus_jax/model/dit_kernels.py)")
+                        help="pallas: the DiT attentions as Pallas kernels (cronus_jax/model/dit_kernels.py)")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()

@@ -435,8 +435,17 @@ def matmul_rate(device) -> float:
     """Measured dense bf16 matmul FLOP/s (the MFU denominator, as bench/inference.py's device_ceilings)."""
     size = 8192 if device.type == "cuda" else 512
     a, b = (torch.randn(size, size, device=device, dtype=torch.bfloat16) for _ in range(2))
-    times, _ = timed(lambda: a @ b, sync_fn(device), warmup=3, iters=20)
-    return 2 * size**3 / statistics.median(times)
+    sync = sync_fn(device)
+    a @ b
+    sync()
+    per_call = []
+    for _ in range(7):  # ten back to back per wait, as bench/inference.py's back_to_back_seconds
+        t0 = time.perf_counter()
+        for _ in range(10):
+            a @ b
+        sync()
+        per_call.append((time.perf_counter() - t0) / 10)
+    return 2 * size**3 / statistics.median(per_call)
 
 
 def print_table(rows: list[dict]) -> None:

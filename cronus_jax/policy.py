@@ -177,7 +177,7 @@ def _tokenizer(spec: dict) -> Any:
 class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: "xla", or "pallas" for the
-    DiT blocks as fused kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU)."""
+    DiT's attentions as Pallas kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),

@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
     parser.add_argument("--dit_kernels", default="xla",
-                        help="'xla', or 'pallas': the DiT blocks as fused Pallas kernels (for NVIDIA GPUs)")
+                        help="'xla', or 'pallas': the DiT's attentions as Pallas kernels (for NVIDIA GPUs)")
     args = parser.parse_args(argv)
     from cronus_jax.policy import InferenceSettings, Policy
 

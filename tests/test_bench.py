@@ -194,9 +194,9 @@ def test_executed_operations_count_loop_bodies_per_iteration():
 def test_gpu_compile_counts_an_h100s_kernels_and_the_pallas_dit_cuts_the_dits():
     """bench/gpu_compile.py compiles qwen05b's batch-1 step for an H100 on this CPU-only machine, Triton
     kernels down to machine code, and counts the kernels by model part. With the XLA DiT, the DiT's 10 DDIM
-    steps hold most of them; with the Pallas DiT, each block of each step is six Triton calls (compiling
-    them caught a bf16 tanh that Triton refuses, which lowering alone had passed), the DiT's count falls to
-    under a third, and the rest of the program is unchanged."""
+    steps hold most of them; with the Pallas attention, each of a block's two attentions is one Triton call
+    in place of XLA's five or six kernels, and the rest of the program is unchanged. (Compiling, not only
+    lowering, is what caught a bf16 tanh that Triton refuses, in an earlier kernel.)"""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
                        "pallas")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
@@ -209,8 +209,11 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_pallas_dit_cuts_the_dits():
     assert xla["operations_by_part"]["dit"] > 0.6 * xla["operations"]
     assert "custom-call:__gpu$xla.gpu.triton" not in xla["operations_by_kind"]
     blocks, sample_steps = 12, 10  # DiT-B; the paper's DDIM steps
-    assert pallas["operations_by_kind"]["custom-call:__gpu$xla.gpu.triton"] == 6 * blocks * sample_steps
-    assert pallas["operations_by_part"]["dit"] < xla["operations_by_part"]["dit"] / 3
+    assert pallas["operations_by_kind"]["custom-call:__gpu$xla.gpu.triton"] == 2 * blocks * sample_steps
+    saved = xla["operations_by_part"]["dit"] - pallas["operations_by_part"]["dit"]
+    # Per block, XLA's head splits, transposes, two batched matmuls and softmax give way to the two kernels
+    # and the split matmuls' reductions, which XLA had fused into the transposes: 7 fewer (849 counted).
+    assert saved >= 7 * blocks * sample_steps, saved
     for part in ("dino", "siglip", "projector", "llm"):
         assert pallas["operations_by_part"][part] == xla["operations_by_part"][part] > 0
 

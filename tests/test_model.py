@@ -387,7 +387,7 @@ def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------------
-# The DiT blocks as fused Pallas kernels (inference)
+# The DiT attentions as Pallas kernels (inference)
 
 
 def _with_random_dit_biases(params):
@@ -401,9 +401,10 @@ def _with_random_dit_biases(params):
 
 
 def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params):
-    """`dit_kernels="pallas"` (six fused kernels per block, run by Pallas's interpreter on CPU) gives the
-    XLA blocks' DDIM + guidance result: the 17 tokens and 9 condition tokens are padded to 32 and 16, so a
-    mask that let padding in, a head sliced at the wrong column or a dropped residual would show."""
+    """`dit_kernels="pallas"` (each attention one Pallas kernel, run by Pallas's interpreter on CPU) gives the
+    XLA blocks' DDIM + guidance result: the 17 tokens and 9 condition tokens are padded to 32 and 16 (with
+    random biases the padding rows are not zero), so a mask that let padding in, or a head read from the
+    wrong columns, would show."""
     params = _with_random_dit_biases(params)
     fused_model = cronus.CronusVLA(tiny_config, dit_kernels="pallas")
     chunk = jax.random.normal(jax.random.key(7), (B, tiny_config.num_frames, tiny_config.llm.width))
@@ -414,8 +415,9 @@ def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, p
 
 
 def test_pallas_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_config):
-    """On the GPU the kernels run in bf16: their rounding error against the float32 DiT (same bf16-rounded
-    weights) is no worse than the XLA blocks' own bf16 error (measured 1.12x on tiny, 1.13x on DiT-B)."""
+    """On the GPU the kernels run in bf16: their mean rounding error against the float32 DiT (same
+    bf16-rounded weights) is no worse than the XLA blocks' own bf16 error (measured 0.93x on tiny, 0.96x on
+    DiT-B; the largest single error, a noisier statistic, 1.48x and 0.93x)."""
     from cronus_jax.model.dit import DiT
 
     c = tiny_config.decoder
@@ -430,25 +432,41 @@ def test_pallas_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(ti
 
     params = bf16_params(jax.random.key(2))
     exact = jax.jit(DiT(c).apply)(jax.tree_util.tree_map(lambda v: v.astype(jnp.float32), params), *args)
-    xla_error = jnp.max(jnp.abs(jax.jit(DiT(c, jnp.bfloat16).apply)(params, *args) - exact))
-    fused_error = jnp.max(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels="pallas").apply)(params, *args) - exact))
-    assert 0 < float(xla_error) < 0.05 * float(jnp.max(jnp.abs(exact)))
-    assert float(fused_error) <= 1.5 * float(xla_error)
+    xla_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16).apply)(params, *args) - exact))
+    fused_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels="pallas").apply)(params, *args) - exact))
+    assert 0 < float(xla_error) < 0.01 * float(jnp.max(jnp.abs(exact)))
+    assert float(fused_error) <= 1.25 * float(xla_error)
 
 
-def test_pallas_dense_tiles_read_each_weight_once_at_batch_one_and_spread_it_over_many_programs():
-    """At batch 1 with guidance (2 samples x 32 padded tokens) one row tile holds both samples, so each weight
-    tile is read once, and the columns are split until many programs stream the weights at once (one
-    program alone reads a weight far slower than the card can). At batch 64 the rows alone give enough
-    programs, and the tiles stay 128 columns wide."""
+def test_pallas_head_attention_matches_xla_attention_on_fused_projections_with_padding():
+    """`dit_kernels.head_attention` reads each head from the fused qkv (or q and fused kv) and ignores the keys
+    past `key_length`: against `layers.attention` on the split, unpadded arrays. A head read from the wrong
+    columns, or padding let in, would differ; so does the result with every key attended to."""
     from cronus_jax.model import dit_kernels
+    from cronus_jax.model.layers import attention
 
-    for n in (768, 2304, 3072):  # DiT-B's projections, qkv and fc1
-        row_block, cols = dit_kernels.dense_tiles(2 * 32, n)
-        assert row_block == 2 * 32 and n % cols == 0 and cols >= 16
-        assert n // cols >= 48, (n, cols)
-    assert dit_kernels.dense_tiles(128 * 32, 768) == (64, 128)
-    assert dit_kernels.column_block(2, 768) == 16  # the attention kernel's, one row program per sample
+    s, heads, head_dim, tokens, keys = 2, 4, 16, 17, 9
+    width = heads * head_dim
+    qkv = jax.random.normal(jax.random.key(0), (s, tokens, 3 * width))
+    q, k, v = (a.reshape(s, tokens, heads, head_dim) for a in jnp.split(qkv, 3, axis=-1))
+    padded = jnp.concatenate([qkv, jnp.ones((s, 32 - tokens, 3 * width))], axis=1)  # padding that would show
+    got = dit_kernels.head_attention(padded, padded, heads=heads, head_dim=head_dim,
+                                     head_offsets=(0, heads, 2 * heads), key_length=tokens)
+    want = attention(q, k, v).reshape(s, tokens, width)
+    np.testing.assert_allclose(np.asarray(got[:, :tokens]), np.asarray(want), rtol=1e-5, atol=1e-5)
+    unmasked = dit_kernels.head_attention(padded, padded, heads=heads, head_dim=head_dim,
+                                          head_offsets=(0, heads, 2 * heads))
+    assert float(jnp.max(jnp.abs(unmasked[:, :tokens] - want))) > 0.1
+
+    kv = jax.random.normal(jax.random.key(1), (s, keys, 2 * width))
+    cross_q = qkv[..., :width]
+    got = dit_kernels.head_attention(dit_kernels.pad_axis(cross_q, 1, 32), dit_kernels.pad_axis(kv, 1, 16),
+                                     heads=heads, head_dim=head_dim, head_offsets=(0, 0, heads), key_length=keys)
+    cross_k, cross_v = (a.reshape(s, keys, heads, head_dim) for a in jnp.split(kv, 2, axis=-1))
+    want = attention(q, cross_k, cross_v).reshape(s, tokens, width)
+    np.testing.assert_allclose(np.asarray(got[:, :tokens]), np.asarray(want), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"head_attention: 17 queries; expected a power of two >= 16"):
+        dit_kernels.head_attention(qkv, padded, heads=heads, head_dim=head_dim, head_offsets=(0, heads, 2 * heads))
 
 
 def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):

@@ -31,8 +31,8 @@ class CronusVLA(nn.Module):
     an H200 cuDNN made the sampler 0.7 ms slower and the backbone 0.3 ms faster, BENCHMARKS.md).
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
     one layer per stack in the compiled program; the parameters and the results are the same either way.
-    `dit_kernels`: "xla", or "pallas" for the DiT blocks as fused Pallas kernels (`dit_kernels.py`;
-    inference only: fewer, larger kernels for the launch-bound DDIM loop, but slower on an H200, BENCHMARKS.md).
+    `dit_kernels`: "xla", or "pallas" for the DiT's attentions as one Pallas kernel each (`dit_kernels.py`;
+    inference only: 9 fewer kernels per block for the launch-bound DDIM loop).
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way."""
 

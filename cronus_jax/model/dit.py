@@ -10,6 +10,7 @@ so an untrained decoder predicts zero noise.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -47,10 +48,11 @@ class DiTBlock(nn.Module):
     attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x: jax.Array, context: jax.Array | None,
-                 keys_values: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    def __call__(self, x: jax.Array, context: jax.Array | None, keys_values: Any = None,
+                 token_length: int | None = None, context_length: int | None = None) -> jax.Array:
         """`keys_values`: the condition's cross-attention keys and values, projected once (`DiT.cross_keys_values`)
-        in place of `context`."""
+        in place of `context`. `token_length`, `context_length`: for the Pallas attention, the tokens and condition
+        tokens before their padding."""
         c = self.config
 
         def norm(name: str) -> nn.LayerNorm:
@@ -59,8 +61,8 @@ class DiTBlock(nn.Module):
         def attn(name: str) -> MultiHeadAttention:
             return MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, name=name)
 
-        x = x + attn("attn")(norm("norm1")(x))
-        x = x + attn("cross_attn")(norm("norm2")(x), context, keys_values)
+        x = x + attn("attn")(norm("norm1")(x), key_length=token_length)
+        x = x + attn("cross_attn")(norm("norm2")(x), context, keys_values, key_length=context_length)
         hidden = int(c.width * c.mlp_ratio)
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
@@ -70,8 +72,8 @@ DIT_KERNELS = ("xla", "pallas")
 
 class DiT(nn.Module):
     """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
-    `kernels`: "xla", or "pallas" for the blocks as fused Pallas kernels (`dit_kernels`; inference only,
-    no gradient; interpreted off the GPU)."""
+    `kernels`: "xla", or "pallas" for the blocks' attentions as Pallas kernels (`dit_kernels`; inference only,
+    no gradient; interpreted off the GPU). `attention_impl` (XLA's or cuDNN's) applies to the XLA kernels."""
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
@@ -82,8 +84,8 @@ class DiT(nn.Module):
 
     def cross_keys_values(self, context: jax.Array) -> tuple:
         """Each block's cross-attention keys and values of the condition tokens (B, C, width), in the layout
-        its blocks take: (keys, values), each (B, C, heads, head_dim), for XLA's; the fused (B, C', 2 x width)
-        with C padded to C' for the Pallas kernels. They depend on the condition alone, so a sampler projects
+        its attention takes: (keys, values), each (B, C, heads, head_dim), for XLA's; the fused (B, C', 2 x width)
+        with C padded to C' for the Pallas kernel. They depend on the condition alone, so a sampler projects
         them once for all its DDIM steps (`cronus.sample_actions`) rather than leave that to XLA, which kept
         the bias add, split and padding inside the loop (bench/gpu_compile.py)."""
         c = self.config
@@ -97,12 +99,13 @@ class DiT(nn.Module):
 
     @nn.compact
     def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array,
-                 keys_values: tuple[jax.Array, ...] | None = None) -> jax.Array:
+                 keys_values: tuple[Any, ...] | None = None) -> jax.Array:
         """noisy_actions (B, K, A), t (B,) int, context (B, C, width) -> predicted noise (B, K, A). With the
         context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned."""
         c = self.config
+        pallas = self.kernels == "pallas" and not self.is_initializing()
         if self.kernels == "pallas":
-            dit_kernels.check_block_shapes(c.width, c.heads, int(c.width * c.mlp_ratio))
+            dit_kernels.check_head_dim(c.width, c.heads)
         actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
             noisy_actions.astype(self.dtype))
         step = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
@@ -110,12 +113,16 @@ class DiT(nn.Module):
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
         block = rematerialized(DiTBlock, self.remat)
-        blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
-        if self.kernels == "pallas" and not self.is_initializing():
-            params = self.variables["params"]
-            x = dit_kernels.fused_blocks([params[f"blocks_{i}"] for i in range(c.depth)], x,
-                                         keys_values or self.cross_keys_values(context), context.shape[1],
-                                         heads=c.heads, eps=c.norm_eps)
+        blocks = [block(c, self.dtype, "pallas" if pallas else self.attention_impl, name=f"blocks_{i}")
+                  for i in range(c.depth)]
+        tokens = x.shape[1]
+        if pallas:
+            # Padded once to the kernel's token count (padding rows are never attended to), cut at the output,
+            # where the slice joins the sampler's next fusion instead of being a kernel of its own.
+            keys_values = keys_values or self.cross_keys_values(context)
+            x = dit_kernels.pad_axis(x, 1, dit_kernels.padded_length(tokens))
+            for block, block_keys_values in zip(blocks, keys_values, strict=True):
+                x = block(x, None, block_keys_values, tokens, context.shape[1])
         elif keys_values is not None:
             for block, block_keys_values in zip(blocks, keys_values, strict=True):
                 x = block(x, None, block_keys_values)
@@ -123,4 +130,4 @@ class DiT(nn.Module):
             x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
         x = layer_norm(c.norm_eps, self.dtype, "final_norm", affine=False)(x)
         out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
-        return out[:, 1:].astype(jnp.float32)
+        return out[:, 1:tokens].astype(jnp.float32)

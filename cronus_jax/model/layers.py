@@ -8,6 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from cronus_jax.model import dit_kernels
+
 Dtype = Any
 dense_init = nn.initializers.truncated_normal(stddev=0.02)
 
@@ -113,7 +115,11 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
 
 
 class MultiHeadAttention(nn.Module):
-    """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`)."""
+    """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`).
+
+    `attention_impl`: as `attention`'s, or "pallas" (the DiT's `kernels="pallas"`): one Pallas kernel reading
+    the heads from the fused projections (`dit_kernels.head_attention`; inference, power-of-two token counts).
+    """
 
     heads: int
     dtype: Dtype = jnp.float32
@@ -121,16 +127,31 @@ class MultiHeadAttention(nn.Module):
     attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x: jax.Array, context: jax.Array | None = None,
-                 keys_values: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
-        """Cross-attention when given `context` tokens, or their keys and values (each (B, C, heads, head_dim))
-        already projected by `kv` (a sampler's step-invariant condition, see `dit.DiT.cross_keys_values`)."""
+    def __call__(self, x: jax.Array, context: jax.Array | None = None, keys_values: Any = None,
+                 key_length: int | None = None) -> jax.Array:
+        """Cross-attention when given `context` tokens, or their keys and values already projected by `kv` (a
+        sampler's step-invariant condition, see `dit.DiT.cross_keys_values`): (keys, values), each (B, C, heads,
+        head_dim), or for "pallas" the fused (B, C, 2 x width). `key_length`: for "pallas", the keys past it
+        are padding."""
         b, t, width = x.shape
         head_dim = width // self.heads
 
         def dense(features: int, name: str) -> nn.Dense:
             return nn.Dense(features, dtype=self.dtype, kernel_init=self.kernel_init, name=name)
 
+        if self.attention_impl == "pallas":
+            if context is None and keys_values is None:
+                queries = keys_values = dense(3 * width, "qkv")(x)
+                offsets = (0, self.heads, 2 * self.heads)
+            else:
+                queries, offsets = dense(width, "q")(x), (0, 0, self.heads)
+                if keys_values is None:
+                    key_length = context.shape[1]
+                    keys_values = dit_kernels.pad_axis(dense(2 * width, "kv")(context), 1,
+                                                       dit_kernels.padded_length(key_length))
+            out = dit_kernels.head_attention(queries, keys_values, heads=self.heads, head_dim=head_dim,
+                                             head_offsets=offsets, key_length=key_length)
+            return dense(width, "proj")(out)
         if context is None and keys_values is None:
             qkv = dense(3 * width, "qkv")(x)
             q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
