@@ -32,7 +32,7 @@ class CronusVLA(nn.Module):
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
     one layer per stack in the compiled program; the parameters and the results are the same either way.
     `dit_kernels`: "xla", or "pallas" for the DiT's attentions as one Pallas kernel each (`dit_kernels.py`;
-    inference only: 9 fewer kernels per block for the launch-bound DDIM loop).
+    inference only: 7 fewer kernels per block for the launch-bound DDIM loop, bench/gpu_compile.py).
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way."""
 
