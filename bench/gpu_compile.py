@@ -1,6 +1,6 @@
 """Compile the control step for an NVIDIA H100 on a machine without one, and count the kernels it would run.
 
-    python bench/gpu_compile.py --variants qwen05b --dit-kernels xla pallas --attention xla cudnn
+    python bench/gpu_compile.py --variants qwen05b --dit-kernels xla pallas --attention xla cudnn --gemms xla cublaslt
     python bench/gpu_compile.py --variants qwen05b --dit-kernels xla --save-hlo hlo/   # keep the programs
 
 (`tiny` does not compile this way: without autotuning XLA finds no valid tile for one of its small matmuls.)
@@ -27,6 +27,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import argparse  # noqa: E402
 import importlib.metadata  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -106,7 +107,7 @@ def abstract_on(tree, device: jax.Device, dtype=None):
                                                                     sharding=sharding), tree)
 
 
-def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False):
+def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False, gemms: str = "xla"):
     """`policy.act_step` (the step bench/inference.py times) compiled for `device`, with bf16 weights."""
     config = model.config
     settings = policy.InferenceSettings()
@@ -117,7 +118,7 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
          jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), jnp.int32), jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), bool),
          jax.eval_shape(lambda: jax.random.key(3))), device)
     with dit_kernels.lowering_for_gpu():
-        traced = control_step(model, settings, unroll).trace(*args)
+        traced = control_step(model, settings, unroll, gemms).trace(*args)
     return traced.lower().compile()
 
 
@@ -133,6 +134,8 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[1])
     parser.add_argument("--dit-kernels", nargs="+", default=["xla", "pallas"], choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
+    parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
+                        help="how the matmuls compile (policy.gemm_compiler_options)")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--save-hlo", default=None, metavar="DIR", help="also write each compiled program's HLO text")
     parser.add_argument("--out", default=None)
@@ -144,23 +147,24 @@ def main() -> None:
         for kernels in args.dit_kernels:
             for attention in args.attention:
                 model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=kernels)
-                for batch in args.batches:
+                for gemms, batch in itertools.product(args.gemms, args.batches):
                     start = time.perf_counter()
-                    hlo_text = compile_step(model, batch, device, args.unroll_ddim).as_text()
+                    hlo_text = compile_step(model, batch, device, args.unroll_ddim, gemms).as_text()
                     rows.append({"variant": variant, "batch": batch, "dit_kernels": kernels, "attention": attention,
-                                 "unroll_ddim": args.unroll_ddim, "compile_s": time.perf_counter() - start,
-                                 **count(hlo_text)})
+                                 "gemms": gemms, "unroll_ddim": args.unroll_ddim,
+                                 "compile_s": time.perf_counter() - start, **count(hlo_text)})
                     if args.save_hlo:
                         Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-                        (Path(args.save_hlo) / f"{variant}_b{batch}_{kernels}_{attention}.hlo").write_text(hlo_text)
+                        name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}.hlo"
+                        (Path(args.save_hlo) / name).write_text(hlo_text)
                     print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per step")
-    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'operations':>10} "
+    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'operations':>10} "
           + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
-        print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['operations']:10d} "
-              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
+        print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
+              f"{r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))

@@ -50,6 +50,8 @@ job inf_cudnn   110 "" "bench/inference.py --variants qwen05b --batches 1 --atte
 job inf_pallas  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --parts --profile 5 --out {out}"
 # The fewest kernels compiled for an H100 (bench/gpu_compile.py: 2,886 against inf_base's 3,930): both levers.
 job inf_fused   180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
+# And every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options): 2,348 kernels compiled for an H100.
+job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --gemms cublaslt --parts --profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

@@ -178,25 +178,28 @@ def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens:
     return float(batch * (frame + 2 * config.diffusion.sample_steps * head))
 
 
-def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, unroll: bool):
-    """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated."""
+def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, unroll: bool, gemms: str = "xla"):
+    """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
+    its matmuls compiled as `gemms` says (`policy.gemm_compiler_options`)."""
     return jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
-                   donate_argnums=(1,))
+                   donate_argnums=(1,), compiler_options=policy.gemm_compiler_options(gemms))
 
 
-def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int) -> dict[str, float]:
+def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, gemms: str) -> dict[str, float]:
     """Median ms of the step's two halves, each jitted alone: the current frame's backbone pass, and DDIM
     with guidance over a feature chunk (what the step costs besides: FIFO, ensemble, dispatch)."""
+    options = policy.gemm_compiler_options(gemms)
     backbone = jax.jit(lambda p, x, i, m: model.apply(p, cronus.to_unit_pixels(x), i, m,
-                                                      method=cronus.CronusVLA.features))
+                                                      method=cronus.CronusVLA.features), compiler_options=options)
     chunk = jnp.zeros((images.shape[0], model.config.num_frames, model.config.llm.width), jnp.bfloat16)
-    sampler = jax.jit(lambda p, c, r: cronus.sample_actions(model, p, c, r, unroll=unroll))
+    sampler = jax.jit(lambda p, c, r: cronus.sample_actions(model, p, c, r, unroll=unroll), compiler_options=options)
     return {"backbone_ms": 1e3 * statistics.median(timed(backbone, params, images, ids, mask, iters=iters)),
             "sampler_ms": 1e3 * statistics.median(timed(sampler, params, chunk, jax.random.key(4), iters=iters))}
 
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
-                  attention: str = "xla", dit_kernels: str = "xla", profile_steps: int = 0) -> list[dict]:
+                  attention: str = "xla", dit_kernels: str = "xla", profile_steps: int = 0,
+                  gemms: str = "xla") -> list[dict]:
     config = CronusConfig.from_dict(model_preset(variant))
     model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels)
     start = time.perf_counter()
@@ -212,7 +215,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
         settings = policy.InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
         state = policy.act_init(batch, config, 7, settings)
-        step = control_step(model, settings, unroll)
+        step = control_step(model, settings, unroll, gemms)
         start = time.perf_counter()
         compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
         compile_s = time.perf_counter() - start
@@ -230,7 +233,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
-                     "dit_kernels": dit_kernels,
+                     "dit_kernels": dit_kernels, "gemms": gemms,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
@@ -242,7 +245,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "operations_by_part": operations_by_part(compiled.as_text()),
                      "peak_memory_gib": peak_memory_gib()})
         if parts:
-            rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters))
+            rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters, gemms))
         rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
                                        compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
@@ -260,6 +263,8 @@ def main() -> None:
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
                         help="pallas: the DiT attentions as Pallas kernels (cronus_jax/model/dit_kernels.py)")
+    parser.add_argument("--gemms", default="xla", choices=policy.GEMMS,
+                        help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options)")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -269,7 +274,7 @@ def main() -> None:
     rows = []
     for variant in args.variants:
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention,
-                              args.dit_kernels, args.profile)
+                              args.dit_kernels, args.profile, args.gemms)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

@@ -28,6 +28,18 @@ from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
 EXECUTIONS = ("ensemble", "chunk")
+GEMMS = ("xla", "cublaslt")
+
+
+def gemm_compiler_options(gemms: str) -> dict[str, bool] | None:
+    """XLA options for how a step's matmuls compile on NVIDIA GPUs (other backends ignore them): "xla", its
+    default (mostly Triton GEMMs, cuBLAS where autotuning picks it), or "cublaslt": every matmul a cuBLASLt
+    call that takes its bias, GELU or residual add as epilogue. Compiled for an H100, "cublaslt" makes a
+    DiT block with the Pallas attention 11 kernels instead of 15, where XLA's Triton GEMMs split the small
+    matmuls' contraction and add the epilogues as kernels of their own (BENCHMARKS.md)."""
+    if gemms not in GEMMS:
+        raise ConfigError(f"gemms={gemms!r}; expected one of {', '.join(GEMMS)}.")
+    return {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True} if gemms == "cublaslt" else None
 
 
 @functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
@@ -177,11 +189,12 @@ def _tokenizer(spec: dict) -> Any:
 class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: "xla", or "pallas" for the
-    DiT's attentions as Pallas kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU)."""
+    DiT's attentions as Pallas kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU).
+    `gemms`: how the step's matmuls compile on the GPU (`gemm_compiler_options`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla"):
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla", gemms: str = "xla"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
@@ -191,7 +204,7 @@ class Policy:
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
-        self._step = jax.jit(self._pure_step)
+        self._step = jax.jit(self._pure_step, compiler_options=gemm_compiler_options(gemms))
         self.reset()
 
     @classmethod

@@ -154,3 +154,5 @@ def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, pallas\."):
         Policy.load(bundle, dit_kernels="triton")
+    with pytest.raises(ValueError, match=r"gemms='cublas'; expected one of xla, cublaslt\."):
+        Policy.load(bundle, gemms="cublas")
