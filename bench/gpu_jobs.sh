@@ -43,15 +43,18 @@ job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b -
 job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --profile 2 --out {out}"
 job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
-# Both kernel levers (inf_fused's), with DDIM unrolled into straight-line code that command buffers (CUDA graphs) take.
-job inf_graphs  180 "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
+# inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)
+# take.
+job inf_graphs  180 "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --dit-kernels pallas \
+--attention cudnn --gemms cublaslt --parts --profile 5 --out {out}"
 job inf_cudnn   110 "" "bench/inference.py --variants qwen05b --batches 1 --attention cudnn --parts --profile 5 --out {out}"
 # Each DiT attention as one Pallas (Triton) kernel instead of XLA's five or six (the sampler's 10 DDIM steps).
 job inf_pallas  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --parts --profile 5 --out {out}"
 # The fewest kernels compiled for an H100 (bench/gpu_compile.py: 2,886 against inf_base's 3,930): both levers.
 job inf_fused   180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
 # And every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options): 2,348 kernels compiled for an H100.
-job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --gemms cublaslt --parts --profile 5 --out {out}"
+job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn \
+--gemms cublaslt --parts --profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

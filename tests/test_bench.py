@@ -227,7 +227,8 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_pallas_dit_cuts_the_dits():
     for row in (xla_lt, pallas_lt):
         assert "fusion:__triton_nested_gemm_fusion" not in row["operations_by_kind"]
         assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 1000
-    assert pallas["operations_by_part"]["dit"] - pallas_lt["operations_by_part"]["dit"] >= (4 * blocks - 4) * sample_steps
+    saved = pallas["operations_by_part"]["dit"] - pallas_lt["operations_by_part"]["dit"]
+    assert saved >= (4 * blocks - 4) * sample_steps, saved
     assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
     assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,567 against 3,930 (2,348 with cuDNN's attention)
 
