@@ -136,6 +136,8 @@ def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
     assert err == "error: crop_area=1.5 must be in (0, 1] (the fraction of the frame kept).\n"
     assert main(["--bundle", str(bundle), "--execution", "chunky"]) == 2
     assert "execution='chunky'; expected one of ('ensemble', 'chunk')" in capsys.readouterr().err
+    assert main(["--bundle", str(bundle), "--gemms", "cublas"]) == 2
+    assert capsys.readouterr().err == "error: gemms='cublas'; expected one of xla, cublaslt.\n"
 
 
 def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
