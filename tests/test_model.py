@@ -460,7 +460,7 @@ def test_pallas_head_attention_matches_xla_attention_on_fused_projections_with_p
 
     kv = jax.random.normal(jax.random.key(1), (s, keys, 2 * width))
     cross_q = qkv[..., :width]
-    got = dit_kernels.head_attention(dit_kernels.pad_axis(cross_q, 1, 32), dit_kernels.pad_axis(kv, 1, 16),
+    got = dit_kernels.head_attention(dit_kernels.pad_tokens(cross_q), dit_kernels.pad_tokens(kv),
                                      heads=heads, head_dim=head_dim, head_offsets=(0, 0, heads), key_length=keys)
     cross_k, cross_v = (a.reshape(s, keys, heads, head_dim) for a in jnp.split(kv, 2, axis=-1))
     want = attention(q, cross_k, cross_v).reshape(s, tokens, width)

@@ -90,7 +90,7 @@ class DiT(nn.Module):
         the bias add, split and padding inside the loop (bench/gpu_compile.py)."""
         c = self.config
         if self.kernels == "pallas":
-            context = dit_kernels.pad_axis(context, 1, dit_kernels.padded_length(context.shape[1]))
+            context = dit_kernels.pad_tokens(context)
         kv = nn.Dense(2 * c.width, dtype=self.dtype, parent=None)
         params = self.variables["params"]
         fused = [kv.apply({"params": params[f"blocks_{i}"]["cross_attn"]["kv"]}, context.astype(self.dtype))
@@ -120,12 +120,10 @@ class DiT(nn.Module):
             # Padded once to the kernel's token count (padding rows are never attended to), cut at the output,
             # where the slice joins the sampler's next fusion instead of being a kernel of its own.
             keys_values = keys_values or self.cross_keys_values(context)
-            x = dit_kernels.pad_axis(x, 1, dit_kernels.padded_length(tokens))
+            x = dit_kernels.pad_tokens(x)
+        if keys_values is not None:
             for block, block_keys_values in zip(blocks, keys_values, strict=True):
                 x = block(x, None, block_keys_values, tokens, context.shape[1])
-        elif keys_values is not None:
-            for block, block_keys_values in zip(blocks, keys_values, strict=True):
-                x = block(x, None, block_keys_values)
         else:
             x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
         x = layer_norm(c.norm_eps, self.dtype, "final_norm", affine=False)(x)

@@ -32,18 +32,15 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pallas_triton
 
 
-def next_power_of_two(n: int) -> int:
-    return 1 << max(n - 1, 0).bit_length()
-
-
 def padded_length(n: int) -> int:
     """Tokens as the kernel takes them: a power of two, at least 16 (Triton's smallest matmul side)."""
-    return max(16, next_power_of_two(n))
+    return max(16, 1 << max(n - 1, 0).bit_length())
 
 
-def pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+def pad_tokens(x: jax.Array) -> jax.Array:
+    """(B, N, ...) -> (B, padded_length(N), ...), zeros after the N tokens."""
     pad = [(0, 0)] * x.ndim
-    pad[axis] = (0, size - x.shape[axis])
+    pad[1] = (0, padded_length(x.shape[1]) - x.shape[1])
     return jnp.pad(x, pad)
 
 
@@ -109,7 +106,7 @@ def head_attention(queries: jax.Array, keys_values: jax.Array, *, heads: int, he
     keys = keys_values.shape[1]
     for name, n in (("queries", t), ("keys", keys)):
         if n != padded_length(n):
-            raise ValueError(f"head_attention: {n} {name}; expected a power of two >= 16 (pad with `pad_axis`).")
+            raise ValueError(f"head_attention: {n} {name}; expected a power of two >= 16 (pad with `pad_tokens`).")
     q_offset, k_offset, v_offset = head_offsets
 
     def head_tile(rows: int, offset: int) -> pl.BlockSpec:

@@ -147,8 +147,7 @@ class MultiHeadAttention(nn.Module):
                 queries, offsets = dense(width, "q")(x), (0, 0, self.heads)
                 if keys_values is None:
                     key_length = context.shape[1]
-                    keys_values = dit_kernels.pad_axis(dense(2 * width, "kv")(context), 1,
-                                                       dit_kernels.padded_length(key_length))
+                    keys_values = dit_kernels.pad_tokens(dense(2 * width, "kv")(context))
             out = dit_kernels.head_attention(queries, keys_values, heads=self.heads, head_dim=head_dim,
                                              head_offsets=offsets, key_length=key_length)
             return dense(width, "proj")(out)
