@@ -204,7 +204,8 @@ class Policy:
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
-        self._step = jax.jit(self._pure_step, compiler_options=gemm_compiler_options(gemms))
+        self.compiler_options = gemm_compiler_options(gemms)
+        self._step = jax.jit(self._pure_step, compiler_options=self.compiler_options)
         self.reset()
 
     @classmethod

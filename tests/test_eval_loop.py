@@ -16,7 +16,8 @@ import pytest
 
 from cronus_jax import robustness
 from cronus_jax.evaluation import policy_loop
-from cronus_jax.policy import InferenceSettings, Policy
+from cronus_jax.policy import InferenceSettings, Policy, gemm_compiler_options
+from cronus_jax.sim import rollout
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA = "cam"
@@ -150,6 +151,39 @@ def _sticky_reference(gs):
     return out
 
 
+class StillState(NamedTuple):
+    obs: dict
+    info: dict
+    done: jax.Array
+
+
+class StillEnv(NamedTuple):
+    """The least make_rollout steps: nothing moves, nothing succeeds."""
+
+    def reset(self, key, trial):
+        false = jnp.zeros((), bool)
+        return StillState({"proprio": jnp.zeros(7)}, dict.fromkeys(("placed", "grasped", "success", "grasp"), false),
+                          false)
+
+    def step(self, state, action):
+        return state
+
+
+def test_gemms_reach_the_rollout_compile(bundle):
+    """`eval.py --gemms cublaslt`: the learned policy carries the Policy's compiler options, and the rollout's
+    jit compiles with its policy's options (a bad value fails that compile; CPU compiles ignore good ones)."""
+    loop = policy_loop.learned_policy(Policy.load(bundle, gemms="cublaslt"), _env())
+    assert loop.compiler_options == gemm_compiler_options("cublaslt") == {
+        "xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True}
+    assert policy_loop.learned_policy(Policy.load(bundle), _env()).compiler_options is None
+    trials = {"trial_id": jnp.arange(2), "episode_steps": jnp.full((2,), 3)}
+    good = dataclasses.replace(rollout.random_policy(), compiler_options=loop.compiler_options)
+    assert rollout.make_rollout(StillEnv(), good, 3)(trials, 0)["success"].shape == (2,)
+    bad = dataclasses.replace(good, compiler_options={"xla_gpu_enable_triton_gemm": "maybe"})
+    with pytest.raises(Exception, match="While setting option xla_gpu_enable_triton_gemm, 'maybe' is not a valid bool"):
+        rollout.make_rollout(StillEnv(), bad, 3)(trials, 0)
+
+
 def test_gripper_post_processing_matches_the_release_rules():
     g = jnp.asarray([0.9, 0.2, 0.5, 0.51])
     state = policy_loop.gripper_init(4)
@@ -186,7 +220,7 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_pa
     cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, "--benchmark", "simplerenv_or",
            "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate", "--trials_per_task", "2",
            "--max_steps", "4", "--batch_size", "4", "--out", str(out), "--videos", "1", "--video_format", "gif",
-           "--progress=false"]
+           "--gemms", "cublaslt", "--progress=false"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=ROOT,
                           env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert done.returncode == 0, done.stderr[-3000:]

@@ -128,7 +128,7 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
         return action, LoopState(act_state, gripper, frames, task)
 
     return BatchPolicy(init=init, step=step, record=lambda ls: {"delivered": ls.frames.last_frame},
-                       params=policy.params)
+                       params=policy.params, compiler_options=policy.compiler_options)
 
 
 def load_policy(path: str, **kwargs) -> Policy:

@@ -33,6 +33,7 @@ class BatchPolicy:
     step: Callable[[Any, Any, Any, jax.Array], tuple[jax.Array, Any]]
     record: Callable[[Any], dict] | None = None  # policy state after a step -> arrays make_rollout may record
     params: Any = None
+    compiler_options: dict | None = None  # the rollout's jit compiles with these (a learned policy's `gemms`)
 
 
 def expert_policy(env: ManipulationEnv) -> BatchPolicy:
@@ -115,7 +116,7 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
         per_step = {k: jnp.swapaxes(v, 0, 1) for k, v in buffers.items()}  # (B, T, ...)
         return {"success": state.info["success"], "grasp": state.info["grasp"], **per_step}
 
-    compiled = jax.jit(run)
+    compiled = jax.jit(run, compiler_options=policy.compiler_options)
 
     def all_rows(trials: dict, rows: np.ndarray | None) -> jax.Array:
         return jnp.asarray(np.arange(np.shape(trials["trial_id"])[0]) if rows is None else rows, jnp.int32)
