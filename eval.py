@@ -52,6 +52,7 @@ flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the
 flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
 flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
 flags.DEFINE_enum("dit_kernels", "xla", ["xla", "pallas"], "the DiT attentions as XLA ops or Pallas kernels (GPU)")
+flags.DEFINE_enum("attention", "xla", ["xla", "cudnn"], "the backbone's attention: XLA's or cuDNN's (GPU)")
 flags.DEFINE_enum("gemms", "xla", ["xla", "cublaslt"], "the matmuls as XLA's Triton GEMMs or cuBLASLt calls (GPU)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
@@ -130,7 +131,7 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
         execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
         crop_area=FLAGS.crop_area)
     loaded = policy_loop.load_policy(FLAGS.checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
-                                      gemms=FLAGS.gemms)
+                                      attention=FLAGS.attention, gemms=FLAGS.gemms)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
     return env, policy_loop.learned_policy(loaded, env, FLAGS.camera), FLAGS.checkpoint
 

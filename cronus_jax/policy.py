@@ -24,6 +24,7 @@ from cronus_jax import text
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
 from cronus_jax.model.dit import DIT_KERNELS
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS
 from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
@@ -40,6 +41,16 @@ def gemm_compiler_options(gemms: str) -> dict[str, bool] | None:
     if gemms not in GEMMS:
         raise ConfigError(f"gemms={gemms!r}; expected one of {', '.join(GEMMS)}.")
     return {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True} if gemms == "cublaslt" else None
+
+
+def check_attention(attention: str) -> None:
+    """A policy's backbone attention must be one of ATTENTION_IMPLEMENTATIONS, and cuDNN's only where this
+    process runs on a GPU: elsewhere it would fail at compile time with a lowering error that names neither."""
+    if attention not in ATTENTION_IMPLEMENTATIONS:
+        raise ConfigError(f"attention={attention!r}; expected one of {', '.join(ATTENTION_IMPLEMENTATIONS)}.")
+    if attention == "cudnn" and jax.default_backend() != "gpu":
+        raise ConfigError(f"attention='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
+                          f"{jax.default_backend()}, so use attention='xla'.")
 
 
 @functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
@@ -190,17 +201,20 @@ class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: "xla", or "pallas" for the
     DiT's attentions as Pallas kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU).
+    `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
     `gemms`: how the step's matmuls compile on the GPU (`gemm_compiler_options`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla", gemms: str = "xla"):
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla", attention: str = "xla",
+                 gemms: str = "xla"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
-        self.model = cronus.CronusVLA(config, dtype, dit_kernels=dit_kernels)
+        check_attention(attention)
+        self.model = cronus.CronusVLA(config, dtype, attention_impl=attention, dit_kernels=dit_kernels)
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)

@@ -167,6 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
     parser.add_argument("--dit_kernels", default="xla",
                         help="'xla', or 'pallas': the DiT's attentions as Pallas kernels (for NVIDIA GPUs)")
+    parser.add_argument("--attention", default="xla",
+                        help="'xla', or 'cudnn': the backbone's attention as cuDNN's fused kernel (NVIDIA GPUs)")
     parser.add_argument("--gemms", default="xla",
                         help="'xla', or 'cublaslt': every matmul a cuBLASLt call with its epilogue (NVIDIA GPUs)")
     args = parser.parse_args(argv)
@@ -177,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                                  horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
     try:
         policy = Policy.load(args.bundle, settings=settings, seed=args.seed, dit_kernels=args.dit_kernels,
-                             gemms=args.gemms)
+                             attention=args.attention, gemms=args.gemms)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
                                                             "image_size": policy.config.image_size,
                                                             "settings": dataclasses.asdict(policy.settings)})
