@@ -22,6 +22,7 @@ from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_rema
 from cronus_jax.model.modulator import Modulator
 
 Params = Any
+DecoderCondition = tuple[jax.Array, tuple, jax.Array]  # see CronusVLA.decoder_condition
 DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the parameter tree
 
 
@@ -73,17 +74,18 @@ class CronusVLA(nn.Module):
         uncond = jnp.broadcast_to(self.uncondition.astype(feature_chunk.dtype), feature_chunk.shape)
         return self.modulator(jnp.where(unconditional[:, None, None], uncond, feature_chunk))
 
-    def decoder_condition(self, feature_chunk: jax.Array, unconditional: jax.Array) -> tuple[jax.Array, tuple]:
-        """(condition tokens, each DiT block's cross-attention keys and values of them): what every DDIM step
-        of one sampling shares, computed once (`sample_actions`)."""
+    def decoder_condition(self, feature_chunk: jax.Array, unconditional: jax.Array) -> DecoderCondition:
+        """(condition tokens, each DiT block's cross-attention keys and values of them, the embedding of every
+        timestep): what every DDIM step of one sampling shares, computed once (`sample_actions`)."""
         tokens = self.condition_tokens(feature_chunk, unconditional)
-        return tokens, self.dit.cross_keys_values(tokens)
+        timesteps = self.dit.timestep_table(self.config.diffusion.train_steps)
+        return tokens, self.dit.cross_keys_values(tokens), timesteps
 
-    def predict_noise_given(self, noisy_actions: jax.Array, t: jax.Array, condition: tuple[jax.Array, tuple]
+    def predict_noise_given(self, noisy_actions: jax.Array, t: jax.Array, condition: DecoderCondition
                             ) -> jax.Array:
         """`predict_noise` with the `decoder_condition` already computed."""
-        tokens, keys_values = condition
-        return self.dit(noisy_actions, t, tokens, keys_values)
+        tokens, keys_values, timesteps = condition
+        return self.dit(noisy_actions, t, tokens, keys_values, timesteps[t])
 
     def __call__(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
         """Touches every parameter once; used only to build the parameter tree."""

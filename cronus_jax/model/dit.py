@@ -97,18 +97,28 @@ class DiT(nn.Module):
                  for i in range(c.depth)]
         return tuple(fused) if self.kernels == "pallas" else tuple(split_keys_values(f, c.heads) for f in fused)
 
+    def timestep_table(self, steps: int) -> jax.Array:
+        """(steps, width): the embedding of every timestep 0..steps-1. A sampler embeds them once and each DDIM
+        step gathers its row (`step_embeddings`), where each step would run the sinusoid and the MLP again."""
+        embedder = TimestepEmbedder(self.config.width, self.dtype, parent=None)
+        return embedder.apply({"params": self.variables["params"]["timestep_embedder"]}, jnp.arange(steps))
+
     @nn.compact
     def __call__(self, noisy_actions: jax.Array, t: jax.Array, context: jax.Array,
-                 keys_values: tuple[Any, ...] | None = None) -> jax.Array:
+                 keys_values: tuple[Any, ...] | None = None, step_embeddings: jax.Array | None = None
+                 ) -> jax.Array:
         """noisy_actions (B, K, A), t (B,) int, context (B, C, width) -> predicted noise (B, K, A). With the
-        context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned."""
+        context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned; with
+        `step_embeddings` (B, width), t's rows of `timestep_table`, t is not embedded again."""
         c = self.config
         pallas = self.kernels == "pallas" and not self.is_initializing()
         if self.kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)
         actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
             noisy_actions.astype(self.dtype))
-        step = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
+        if step_embeddings is None:
+            step_embeddings = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)
+        step = step_embeddings.astype(self.dtype)
         x = jnp.concatenate([step[:, None], actions], axis=1)
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
