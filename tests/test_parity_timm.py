@@ -399,3 +399,17 @@ def test_mismatches_are_all_reported_at_once(siglip):
                               "cls_token": np.zeros((1, 1, WIDTH)), "reg_token": np.zeros((1, 4, WIDTH))},
                              style="siglip", heads=HEADS)
 
+
+
+def test_exact_gelu_in_bf16_rounds_as_torch_does():
+    """The DINOv2 blocks' and the projector's exact GELU on bf16 activations: PyTorch computes it in float32
+    and rounds once, and so must `layers.gelu` (jax's own `nn.gelu` runs in bf16 and is further off)."""
+    from cronus_jax.model.layers import gelu
+
+    x = np.linspace(-6.0, 6.0, 4097, dtype=np.float32)
+    x_bf16 = torch.from_numpy(x).to(torch.bfloat16)
+    want = torch.nn.functional.gelu(x_bf16).float().numpy()
+    got = np.asarray(gelu(jnp.asarray(x_bf16.float().numpy(), jnp.bfloat16), False).astype(jnp.float32))
+    one_step = np.abs(want) * 2.0**-7 + 1e-6  # a bf16 step at each value (absolute in the far tail, ~1e-7)
+    assert np.all(np.abs(got - want) <= one_step)
+    assert np.mean(got == want) > 0.85  # nn.gelu's bf16 form: 57% the same

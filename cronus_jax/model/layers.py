@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -92,6 +93,15 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
     return jax.lax.scan(body, x, stacked)[0]
 
 
+def gelu(x: jax.Array, approximate: bool) -> jax.Array:
+    """GELU; the exact (erf) form computed in float32 as PyTorch computes it for bf16 inputs. `nn.gelu`'s
+    exact form runs in the input's dtype and compiled for an H100 as two kernels where this is one."""
+    if approximate:
+        return nn.gelu(x, approximate=True)
+    x32 = x.astype(jnp.float32)
+    return (0.5 * x32 * (1.0 + jax.lax.erf(x32 * (1.0 / math.sqrt(2.0))))).astype(x.dtype)
+
+
 class Mlp(nn.Module):
     """Linear -> GELU -> Linear, the MLP of every ViT and DiT block."""
 
@@ -104,7 +114,7 @@ class Mlp(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         out = x.shape[-1]
         x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=self.kernel_init, name="fc1")(x)
-        x = nn.gelu(x, approximate=self.approximate_gelu)
+        x = gelu(x, self.approximate_gelu)
         return nn.Dense(out, dtype=self.dtype, kernel_init=self.kernel_init, name="fc2")(x)
 
 
