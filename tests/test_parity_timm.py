@@ -400,7 +400,6 @@ def test_mismatches_are_all_reported_at_once(siglip):
                              style="siglip", heads=HEADS)
 
 
-
 def test_exact_gelu_in_bf16_rounds_as_torch_does():
     """The DINOv2 blocks' and the projector's exact GELU on bf16 activations: PyTorch computes it in float32
     and rounds once, and so must `layers.gelu` (jax's own `nn.gelu` runs in bf16 and is further off)."""
