@@ -408,7 +408,7 @@ def test_exact_gelu_in_bf16_rounds_as_torch_does():
     x = np.linspace(-6.0, 6.0, 4097, dtype=np.float32)
     x_bf16 = torch.from_numpy(x).to(torch.bfloat16)
     want = torch.nn.functional.gelu(x_bf16).float().numpy()
-    got = np.asarray(gelu(jnp.asarray(x_bf16.float().numpy(), jnp.bfloat16), False).astype(jnp.float32))
+    got = np.asarray(gelu(jnp.asarray(x_bf16.float().numpy(), jnp.bfloat16), approximate=False).astype(jnp.float32))
     one_step = np.abs(want) * 2.0**-7 + 1e-6  # a bf16 step at each value (absolute in the far tail, ~1e-7)
     assert np.all(np.abs(got - want) <= one_step)
     assert np.mean(got == want) > 0.85  # nn.gelu's bf16 form: 57% the same

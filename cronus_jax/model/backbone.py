@@ -31,10 +31,10 @@ class Projector(nn.Module):
         if self.kind == "linear":
             return dense(self.out_width, "fc1")(x)
         if self.kind == "gelu-mlp":
-            return dense(self.out_width, "fc2")(gelu(dense(self.out_width, "fc1")(x), False))
+            return dense(self.out_width, "fc2")(gelu(dense(self.out_width, "fc1")(x), approximate=False))
         if self.kind == "fused-gelu-mlp":  # the fused width is 4x the *vision* width
-            x = gelu(dense(4 * x.shape[-1], "fc1")(x), False)
-            x = gelu(dense(self.out_width, "fc2")(x), False)
+            x = gelu(dense(4 * x.shape[-1], "fc1")(x), approximate=False)
+            x = gelu(dense(self.out_width, "fc2")(x), approximate=False)
             return dense(self.out_width, "fc3")(x)
         raise ValueError(f"projector kind {self.kind!r}; expected linear, gelu-mlp or fused-gelu-mlp.")
 

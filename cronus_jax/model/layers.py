@@ -93,7 +93,7 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
     return jax.lax.scan(body, x, stacked)[0]
 
 
-def gelu(x: jax.Array, approximate: bool) -> jax.Array:
+def gelu(x: jax.Array, *, approximate: bool) -> jax.Array:
     """GELU; the exact (erf) form computed in float32 as PyTorch computes it for bf16 inputs. `nn.gelu`'s
     exact form runs in the input's dtype and compiled for an H100 as two kernels where this is one."""
     if approximate:
@@ -114,7 +114,7 @@ class Mlp(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         out = x.shape[-1]
         x = nn.Dense(self.hidden, dtype=self.dtype, kernel_init=self.kernel_init, name="fc1")(x)
-        x = gelu(x, self.approximate_gelu)
+        x = gelu(x, approximate=self.approximate_gelu)
         return nn.Dense(out, dtype=self.dtype, kernel_init=self.kernel_init, name="fc2")(x)
 
 
