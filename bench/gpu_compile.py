@@ -1,6 +1,6 @@
 """Compile the control step for an NVIDIA H100 on a machine without one, and count the kernels it would run.
 
-    python bench/gpu_compile.py --variants qwen05b --dit-kernels xla pallas --attention xla cudnn --gemms xla cublaslt
+    python bench/gpu_compile.py --variants qwen05b --attention xla cudnn --gemms xla cublaslt  # every DiT kind
     python bench/gpu_compile.py --variants qwen05b --dit-kernels xla --save-hlo hlo/   # keep the programs
 
 (`tiny` does not compile this way: without autotuning XLA finds no valid tile for one of its small matmuls.)
@@ -41,8 +41,7 @@ from jax.experimental import topologies  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus, dit_kernels  # noqa: E402
-from cronus_jax.model.config import CronusConfig  # noqa: E402
-from cronus_jax.model.dit import DIT_KERNELS  # noqa: E402
+from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
@@ -132,7 +131,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", "--config", nargs="+", default=["qwen05b"])
     parser.add_argument("--batches", nargs="+", type=int, default=[1])
-    parser.add_argument("--dit-kernels", nargs="+", default=["xla", "pallas"], choices=DIT_KERNELS)
+    parser.add_argument("--dit-kernels", nargs="+", default=list(DIT_KERNELS), choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
                         help="how the matmuls compile (policy.gemm_compiler_options)")

@@ -55,6 +55,12 @@ job inf_fused   180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-
 # And every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options): 2,348 kernels compiled for an H100.
 job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
+# The DiT's attentions as XLA's fused products and sums over 24 padded tokens (`--dit-kernels reduce`): 2,780 kernels
+# compiled for an H100 against inf_base's 3,870; with the cuDNN backbone and cuBLASLt GEMMs besides, the fewest.
+job inf_reduce  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --parts --profile 5 \
+--out {out}"
+job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
+--gemms cublaslt --parts --profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

@@ -34,8 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
-from cronus_jax.model.config import CronusConfig  # noqa: E402
-from cronus_jax.model.dit import DIT_KERNELS  # noqa: E402
+from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 

@@ -22,8 +22,7 @@ import numpy as np
 from cronus_jax import actions as act
 from cronus_jax import text
 from cronus_jax.model import cronus
-from cronus_jax.model.config import ConfigError, CronusConfig
-from cronus_jax.model.dit import DIT_KERNELS
+from cronus_jax.model.config import DIT_KERNELS, ConfigError, CronusConfig
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS
 from cronus_jax.weights import store
 
@@ -199,8 +198,8 @@ def _tokenizer(spec: dict) -> Any:
 
 class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
-    centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: "xla", or "pallas" for the
-    DiT's attentions as Pallas kernels (`CronusVLA`; same actions, fewer kernels per step on the GPU).
+    centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
+    compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
     `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
     `gemms`: how the step's matmuls compile on the GPU (`gemm_compiler_options`)."""
 

@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
     parser.add_argument("--dit_kernels", default="xla",
-                        help="'xla', or 'pallas': the DiT's attentions as Pallas kernels (for NVIDIA GPUs)")
+                        help="'xla' (batched matmuls), 'reduce' (fused products and sums: fewer GPU kernels), or "
+                             "'pallas' (Pallas kernels, NVIDIA GPUs): how the DiT's attentions compile")
     parser.add_argument("--attention", default="xla",
                         help="'xla', or 'cudnn': the backbone's attention as cuDNN's fused kernel (NVIDIA GPUs)")
     parser.add_argument("--gemms", default="xla",

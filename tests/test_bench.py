@@ -191,46 +191,57 @@ def test_executed_operations_count_loop_bodies_per_iteration():
         executed_operations("HloModule empty")
 
 
-def test_gpu_compile_counts_an_h100s_kernels_and_the_pallas_dit_cuts_the_dits():
+def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     """bench/gpu_compile.py compiles qwen05b's batch-1 step for an H100 on this CPU-only machine, Triton
     kernels down to machine code, and counts the kernels by model part. With the XLA DiT, the DiT's 10 DDIM
     steps hold most of them; with the Pallas attention, each of a block's two attentions is one Triton call
-    in place of XLA's five or six, and the rest of the program is unchanged; with the matmuls as cuBLASLt
-    calls besides (`--gemms cublaslt`), their bias, GELU and residual adds become epilogues. (Compiling, not
-    only lowering, is what caught a bf16 tanh that Triton refuses, in an earlier kernel.)"""
+    in place of XLA's five or six, and the rest of the program is unchanged; with the "reduce" attention, XLA
+    fuses each into three kernels or fewer; with the matmuls as cuBLASLt calls besides (`--gemms cublaslt`),
+    their bias, GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16
+    tanh that Triton refuses, in an earlier kernel.)"""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
-                       "pallas", "--gemms", "xla", "cublaslt")
+                       "reduce", "pallas", "--gemms", "xla", "cublaslt")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
-    xla, xla_lt, pallas, pallas_lt = result["rows"]
+    xla, xla_lt, reduce, reduce_lt, pallas, pallas_lt = result["rows"]
     assert [(r["dit_kernels"], r["gemms"]) for r in result["rows"]] == [
-        ("xla", "xla"), ("xla", "cublaslt"), ("pallas", "xla"), ("pallas", "cublaslt")]
+        ("xla", "xla"), ("xla", "cublaslt"), ("reduce", "xla"), ("reduce", "cublaslt"), ("pallas", "xla"),
+        ("pallas", "cublaslt")]
     for row in result["rows"]:
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert sum(row["operations_by_kind"].values()) == row["operations"]
-    for row in (xla, pallas):
+    for row in (xla, reduce, pallas):
         assert row["operations_by_kind"]["fusion:__triton_nested_gemm_fusion"] > 100  # matmuls as Triton GEMMs
     assert 3000 < xla["operations"] < 6000  # an H200 ran 3,978 of this program before its last fix (BENCHMARKS.md)
     assert xla["operations_by_part"]["dit"] > 0.6 * xla["operations"]
-    assert "custom-call:__gpu$xla.gpu.triton" not in xla["operations_by_kind"]
+    for row in (xla, reduce):
+        assert "custom-call:__gpu$xla.gpu.triton" not in row["operations_by_kind"]
     blocks, sample_steps = 12, 10  # DiT-B; the paper's DDIM steps
     assert pallas["operations_by_kind"]["custom-call:__gpu$xla.gpu.triton"] == 2 * blocks * sample_steps
     # Per block, XLA's head splits, transposes, two batched matmuls and softmax give way to the two kernels
     # and the split matmuls' reductions, which XLA had fused into the transposes: 7 fewer (849 counted).
     saved = xla["operations_by_part"]["dit"] - pallas["operations_by_part"]["dit"]
     assert saved >= 7 * blocks * sample_steps, saved
+    # The products and sums: 9 fewer a block (1,618 against 2,708 counted), with no kernel of Pallas's.
+    saved = xla["operations_by_part"]["dit"] - reduce["operations_by_part"]["dit"]
+    assert saved >= 8 * blocks * sample_steps, saved
     for part in ("dino", "siglip", "projector", "llm"):
-        assert pallas["operations_by_part"][part] == xla["operations_by_part"][part] > 0
+        assert pallas["operations_by_part"][part] == reduce["operations_by_part"][part] == \
+            xla["operations_by_part"][part] > 0
     # cuBLASLt: no Triton GEMM is left, and a block's six matmuls take their epilogues: with the Pallas
     # attention 4 fewer kernels a block, less 4 a step that pad the embedders' and final layer's odd-sized
     # matmuls for cuBLAS (1,454 against 1,894 counted); with XLA's attention its transposes no longer fuse
-    # with the matmuls, and the DiT grows (3,493 against 2,743), which is why it is an option.
-    for row in (xla_lt, pallas_lt):
+    # with the matmuls, and the DiT grows (3,493 against 2,743), which is why it is an option. The "reduce"
+    # DiT's 24 tokens need no padding for cuBLAS, and it has no head transposes: 1,408 against 1,618.
+    for row in (xla_lt, reduce_lt, pallas_lt):
         assert "fusion:__triton_nested_gemm_fusion" not in row["operations_by_kind"]
         assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 1000
     saved = pallas["operations_by_part"]["dit"] - pallas_lt["operations_by_part"]["dit"]
     assert saved >= (4 * blocks - 4) * sample_steps, saved
+    saved = reduce["operations_by_part"]["dit"] - reduce_lt["operations_by_part"]["dit"]
+    assert saved >= blocks * sample_steps, saved
     assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
     assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,567 against 3,930 (2,348 with cuDNN's attention)
+    assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,497 against 3,870
 
 
 def test_train_step_bench_reports_mfu():

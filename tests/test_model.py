@@ -400,13 +400,14 @@ def _with_random_dit_biases(params):
                        "dit": jax.tree_util.tree_map_with_path(perturb, params["params"]["dit"])}}
 
 
-def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params):
-    """`dit_kernels="pallas"` (each attention one Pallas kernel, run by Pallas's interpreter on CPU) gives the
-    XLA blocks' DDIM + guidance result: the 17 tokens and 9 condition tokens are padded to 32 and 16 (with
-    random biases the padding rows are not zero), so a mask that let padding in, or a head read from the
-    wrong columns, would show."""
+@pytest.mark.parametrize("kernels", ["reduce", "pallas"])
+def test_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params, kernels):
+    """`dit_kernels="reduce"` (XLA's products and sums) and `"pallas"` (each attention one Pallas kernel, run
+    by Pallas's interpreter on CPU) give the XLA blocks' DDIM + guidance result: the 17 tokens are padded to
+    24 or 32 (and for Pallas the 9 condition tokens to 16; with random biases the padding rows are not zero),
+    so a mask that let padding in, or a head read from the wrong columns, would show."""
     params = _with_random_dit_biases(params)
-    fused_model = cronus.CronusVLA(tiny_config, dit_kernels="pallas")
+    fused_model = cronus.CronusVLA(tiny_config, dit_kernels=kernels)
     chunk = jax.random.normal(jax.random.key(7), (B, tiny_config.num_frames, tiny_config.llm.width))
     sample = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
     reference, fused = sample(model, params, chunk), sample(fused_model, params, chunk)
@@ -414,10 +415,11 @@ def test_pallas_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, p
     np.testing.assert_allclose(np.asarray(fused), np.asarray(reference), rtol=1e-4, atol=1e-5)
 
 
-def test_pallas_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_config):
+@pytest.mark.parametrize("kernels", ["reduce", "pallas"])
+def test_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_config, kernels):
     """On the GPU the kernels run in bf16: their mean rounding error against the float32 DiT (same
-    bf16-rounded weights) is no worse than the XLA blocks' own bf16 error (measured 0.93x on tiny, 0.96x on
-    DiT-B; the largest single error, a noisier statistic, 1.48x and 0.93x)."""
+    bf16-rounded weights) is no worse than the XLA blocks' own bf16 error (Pallas: measured 0.93x on tiny,
+    0.96x on DiT-B; the largest single error, a noisier statistic, 1.48x and 0.93x)."""
     from cronus_jax.model.dit import DiT
 
     c = tiny_config.decoder
@@ -433,9 +435,32 @@ def test_pallas_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(ti
     params = bf16_params(jax.random.key(2))
     exact = jax.jit(DiT(c).apply)(jax.tree_util.tree_map(lambda v: v.astype(jnp.float32), params), *args)
     xla_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16).apply)(params, *args) - exact))
-    fused_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels="pallas").apply)(params, *args) - exact))
+    fused_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels=kernels).apply)(params, *args) - exact))
     assert 0 < float(xla_error) < 0.01 * float(jnp.max(jnp.abs(exact)))
     assert float(fused_error) <= 1.25 * float(xla_error)
+
+
+def test_reduced_attention_matches_the_matmul_attention_and_its_gradient_with_padding():
+    """`layers.reduced_attention` (the DiT's `kernels="reduce"`) against `layers.attention` on the unpadded keys:
+    values and gradients. Padding keys past `key_length` are ignored; attended to, they change the result."""
+    from cronus_jax.model.layers import attention, reduced_attention
+
+    q = jax.random.normal(jax.random.key(0), (2, 17, 4, 16))
+    k, v = (jax.random.normal(jax.random.key(i), (2, 24, 4, 16)) for i in (1, 2))
+    weights = jax.random.normal(jax.random.key(3), q.shape)
+
+    def loss(attend, q, k, v):
+        return jnp.sum(weights * attend(q, k, v))
+
+    want = jax.value_and_grad(lambda *a: loss(attention, *a[:1], *(x[:, :17] for x in a[1:])), (0, 1, 2))(q, k, v)
+    got = jax.value_and_grad(lambda *a: loss(lambda *b: reduced_attention(*b, key_length=17), *a), (0, 1, 2))(q, k, v)
+    np.testing.assert_allclose(float(got[0]), float(want[0]), rtol=1e-5)
+    for got_grad, want_grad in zip(got[1], want[1]):
+        np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-4, atol=1e-5)
+    assert float(jnp.max(jnp.abs(got[1][1][:, :17]))) > 0.1  # keys have gradients, the padding's are zero
+    unmasked = reduced_attention(q, k, v)
+    assert float(jnp.max(jnp.abs(unmasked - attention(q, k[:, :17], v[:, :17])))) > 0.1
+    np.testing.assert_allclose(np.asarray(unmasked), np.asarray(attention(q, k, v)), rtol=1e-5, atol=1e-5)
 
 
 def test_pallas_head_attention_matches_xla_attention_on_fused_projections_with_padding():
@@ -475,6 +500,6 @@ def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     expected = r"dit_kernels='pallas' cannot run this DiT: head_dim 24 \(width 96 / heads 4\) must be a power of two"
     with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, dit_kernels="pallas"), jax.random.key(0)))
-    with pytest.raises(ValueError, match=r"dit_kernels 'triton'; expected one of \('xla', 'pallas'\)"):
+    with pytest.raises(ValueError, match=r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas'\)"):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
                                                   jax.random.key(0)))

@@ -147,20 +147,22 @@ def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
 
 
 def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
-    """`Policy(dit_kernels="pallas")` (what `serve --dit_kernels pallas` and `eval.py --dit_kernels=pallas`
-    load) gives the XLA policy's actions, step after step (float32, so rounding does not hide a difference)."""
-    xla, fused = (Policy.load(bundle, dtype=jnp.float32, dit_kernels=k) for k in ("xla", "pallas"))
-    assert fused.model.dit_kernels == "pallas"
+    """`Policy(dit_kernels="reduce")` and `"pallas"` (what `serve --dit_kernels ...` and `eval.py --dit_kernels=...`
+    load) give the XLA policy's actions, step after step (float32, so rounding does not hide a difference)."""
+    xla, *fused = (Policy.load(bundle, dtype=jnp.float32, dit_kernels=k) for k in ("xla", "reduce", "pallas"))
+    assert [policy.model.dit_kernels for policy in fused] == ["reduce", "pallas"]
     # One training step leaves the zero-initialised final DiT layer near zero, and actions near the noise
     # whatever the blocks compute: give it weights, the same in both.
     final = xla.params["params"]["dit"]["final"]
     final["kernel"] = 0.3 * jax.random.normal(jax.random.key(0), final["kernel"].shape)
-    fused.params = xla.params
+    for policy in fused:
+        policy.params = xla.params
     for frame in _frames(2, seed=2):
         want = xla.step(frame, "push the red block to the green square")
-        got = fused.step(frame, "push the red block to the green square")
-        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
-    with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, pallas\."):
+        for policy in fused:
+            got = policy.step(frame, "push the red block to the green square")
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=policy.model.dit_kernels)
+    with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, reduce, pallas\."):
         Policy.load(bundle, dit_kernels="triton")
     with pytest.raises(ValueError, match=r"gemms='cublas'; expected one of xla, cublaslt\."):
         Policy.load(bundle, gemms="cublas")

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 from cronus_jax.actions import ActionTokenizer
 from cronus_jax.model import diffusion
 from cronus_jax.model.backbone import Backbone
-from cronus_jax.model.config import CronusConfig
-from cronus_jax.model.dit import DIT_KERNELS, DiT
+from cronus_jax.model.config import DIT_KERNELS, CronusConfig
+from cronus_jax.model.dit import DiT
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
 from cronus_jax.model.modulator import Modulator
 
@@ -32,8 +32,9 @@ class CronusVLA(nn.Module):
     an H200 cuDNN made the sampler 0.7 ms slower and the backbone 0.3 ms faster, BENCHMARKS.md).
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
     one layer per stack in the compiled program; the parameters and the results are the same either way.
-    `dit_kernels`: "xla", or "pallas" for the DiT's attentions as one Pallas kernel each (`dit_kernels.py`;
-    inference only: 7 fewer kernels per block for the launch-bound DDIM loop, bench/gpu_compile.py).
+    `dit_kernels`: the DiT's attentions as XLA's batched matmuls ("xla"), as XLA's fused products and sums
+    ("reduce"), or as one Pallas kernel each ("pallas", `dit_kernels.py`; inference only): fewer kernels for
+    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py.
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way."""
 

@@ -67,13 +67,21 @@ class DiTBlock(nn.Module):
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
 
-DIT_KERNELS = ("xla", "pallas")
+def padded_tokens(tokens: int, kernels: str) -> int:
+    """The token count the blocks run on. "pallas": a power of two (`dit_kernels.padded_length`). "reduce": a
+    multiple of 8, the row multiple cuBLAS takes bf16 matmuls in; on 17 tokens XLA pads each cuBLAS matmul's
+    input (and residual) in a kernel of its own (bench/gpu_compile.py)."""
+    if kernels == "pallas":
+        return dit_kernels.padded_length(tokens)
+    return -(-tokens // 8) * 8 if kernels == "reduce" else tokens
 
 
 class DiT(nn.Module):
     """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
-    `kernels`: "xla", or "pallas" for the blocks' attentions as Pallas kernels (`dit_kernels`; inference only,
-    no gradient; interpreted off the GPU). `attention_impl` (XLA's or cuDNN's) applies to the XLA kernels."""
+    `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
+    tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: about half the kernels a DDIM step
+    compiles to for an H100); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
+    interpreted off the GPU). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
@@ -111,7 +119,7 @@ class DiT(nn.Module):
         context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned; with
         `step_embeddings` (B, width), t's rows of `timestep_table`, t is not embedded again."""
         c = self.config
-        pallas = self.kernels == "pallas" and not self.is_initializing()
+        padded = self.kernels != "xla" and not self.is_initializing()
         if self.kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)
         actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
@@ -123,14 +131,14 @@ class DiT(nn.Module):
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
         block = rematerialized(DiTBlock, self.remat)
-        blocks = [block(c, self.dtype, "pallas" if pallas else self.attention_impl, name=f"blocks_{i}")
+        blocks = [block(c, self.dtype, self.kernels if padded else self.attention_impl, name=f"blocks_{i}")
                   for i in range(c.depth)]
         tokens = x.shape[1]
-        if pallas:
-            # Padded once to the kernel's token count (padding rows are never attended to), cut at the output,
-            # where the slice joins the sampler's next fusion instead of being a kernel of its own.
+        if padded:
+            # Padded once (padding rows are never attended to), cut at the output, where the slice joins the
+            # sampler's next fusion instead of being a kernel of its own.
             keys_values = keys_values or self.cross_keys_values(context)
-            x = dit_kernels.pad_tokens(x)
+            x = jnp.pad(x, ((0, 0), (0, padded_tokens(tokens, self.kernels) - tokens), (0, 0)))
         if keys_values is not None:
             for block, block_keys_values in zip(blocks, keys_values, strict=True):
                 x = block(x, None, block_keys_values, tokens, context.shape[1])

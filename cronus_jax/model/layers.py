@@ -61,6 +61,23 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
     return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, implementation=implementation)
 
 
+def reduced_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, key_length: int | None = None) -> jax.Array:
+    """`attention` of (B, T, heads, head_dim) arrays written as broadcast products and sums, in float32, rather
+    than as batched matmuls; keys from `key_length` on are padding. For a few dozen tokens (the DiT's) XLA
+    fuses it into three kernels, scores, softmax and weighted sum, each reading the heads where they lie; the
+    matmul form compiles to five or six for an H100, with the head transposes (bench/gpu_compile.py). Each
+    product is fused into its sum, never stored, so it is for short sequences only: T x S x head_dim terms
+    per head."""
+    dtype = q.dtype
+    q, k, v = (a.astype(jnp.float32).transpose(0, 2, 1, 3) for a in (q, k, v))  # (B, heads, T or S, head_dim)
+    scores = jnp.sum(q[:, :, :, None] * k[:, :, None], axis=-1) * q.shape[-1] ** -0.5  # (B, heads, T, S)
+    if key_length is not None and key_length < k.shape[2]:
+        scores = jnp.where(jnp.arange(k.shape[2]) < key_length, scores, -jnp.inf)
+    probs = jax.nn.softmax(scores, axis=-1)
+    out = jnp.sum(probs[..., None] * v[:, :, None], axis=3)  # (B, heads, T, head_dim)
+    return out.transpose(0, 2, 1, 3).astype(dtype)
+
+
 def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool) -> jax.Array:
     """x through `layers` (submodules of one type and configuration) in order, each called once; or, with
     `scan`, as one `lax.scan` over their stacked parameters.
@@ -127,8 +144,9 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
 class MultiHeadAttention(nn.Module):
     """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`).
 
-    `attention_impl`: as `attention`'s, or "pallas" (the DiT's `kernels="pallas"`): one Pallas kernel reading
-    the heads from the fused projections (`dit_kernels.head_attention`; inference, power-of-two token counts).
+    `attention_impl`: as `attention`'s; "reduce" (the DiT's `kernels="reduce"`): `reduced_attention`; or "pallas"
+    (the DiT's `kernels="pallas"`): one Pallas kernel reading the heads from the fused projections
+    (`dit_kernels.head_attention`; inference, power-of-two token counts).
     """
 
     heads: int
@@ -141,8 +159,8 @@ class MultiHeadAttention(nn.Module):
                  key_length: int | None = None) -> jax.Array:
         """Cross-attention when given `context` tokens, or their keys and values already projected by `kv` (a
         sampler's step-invariant condition, see `dit.DiT.cross_keys_values`): (keys, values), each (B, C, heads,
-        head_dim), or for "pallas" the fused (B, C, 2 x width). `key_length`: for "pallas", the keys past it
-        are padding."""
+        head_dim), or for "pallas" the fused (B, C, 2 x width). `key_length`: for "reduce" and "pallas", the keys
+        past it are padding."""
         b, t, width = x.shape
         head_dim = width // self.heads
 
@@ -169,7 +187,11 @@ class MultiHeadAttention(nn.Module):
             if keys_values is None:
                 keys_values = split_keys_values(dense(2 * width, "kv")(context), self.heads)
             k, v = keys_values
-        out = attention(q, k, v, implementation=self.attention_impl).reshape(b, t, width)
+        if self.attention_impl == "reduce":
+            out = reduced_attention(q, k, v, key_length=key_length)
+        else:
+            out = attention(q, k, v, implementation=self.attention_impl)
+        out = out.reshape(b, t, width)
         return dense(width, "proj")(out)
 
 
