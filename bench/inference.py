@@ -4,6 +4,7 @@ guidance, FIFO update, adaptive ensemble) with random bf16 weights, against the 
     python bench/inference.py --variants qwen05b llama7b --batches 1 8 64 --out results.json
     python bench/inference.py --variants tiny --batches 1 --iters 3        # CPU smoke run
     python bench/inference.py --variants qwen05b --batches 1 --profile 5   # where the step's time goes
+    python bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce   # a lever beside its baseline
 
 The last line printed is the whole result as one JSON object.
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import json
 import statistics
 import sys
@@ -197,17 +199,23 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, ge
 
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
-                  attention: str = "xla", dit_kernels: str = "xla", profile_steps: int = 0,
-                  gemms: str = "xla") -> list[dict]:
+                  kernel_choices: list[tuple[str, str, str]] = (("xla", "xla", "xla"),), profile_steps: int = 0
+                  ) -> list[dict]:
+    """Rows for each batch and each (attention, dit_kernels, gemms) of `kernel_choices`, all on the same random
+    weights drawn once (the choices share one parameter tree), so a lever and its baseline are compared in
+    one process on one card."""
     config = CronusConfig.from_dict(model_preset(variant))
-    model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels)
+    models = {(attention, dit_kernels): cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention,
+                                                         dit_kernels=dit_kernels)
+              for attention, dit_kernels, _ in kernel_choices}
     start = time.perf_counter()
-    params = jax.block_until_ready(random_params(model, jnp.bfloat16))
+    params = jax.block_until_ready(random_params(next(iter(models.values())), jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(params, config, 2)
     streamed_bytes = used_weight_bytes(params, config, 2, dit_reads=config.diffusion.sample_steps)
     rows = []
-    for batch in batches:
+    for batch, (attention, dit_kernels, gemms) in itertools.product(batches, kernel_choices):
+        model = models[attention, dit_kernels]
         s = config.image_size
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
         ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, min(1000, config.llm.vocab_size))
@@ -218,7 +226,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         start = time.perf_counter()
         compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
         compile_s = time.perf_counter() - start
-        print(f"# {variant} batch {batch}: compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
+        print(f"# {variant} batch {batch} ({attention}, {dit_kernels}, {gemms}): compiled in {compile_s:.1f} s",
+              file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         xla_flops = float(cost.get("flops", float("nan")))
@@ -259,10 +268,12 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
-    parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
-    parser.add_argument("--dit-kernels", default="xla", choices=DIT_KERNELS,
-                        help="pallas: the DiT attentions as Pallas kernels (cronus_jax/model/dit_kernels.py)")
-    parser.add_argument("--gemms", default="xla", choices=policy.GEMMS,
+    # Several values of these three: every combination, each a row, on the same weights in this one process.
+    parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS,
+                        help="cudnn: the backbone's attentions as cuDNN's fused kernel")
+    parser.add_argument("--dit-kernels", nargs="+", default=["xla"], choices=DIT_KERNELS,
+                        help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels")
+    parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
                         help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options)")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
@@ -272,15 +283,16 @@ def main() -> None:
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
-        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, args.attention,
-                              args.dit_kernels, args.profile, args.gemms)
+        choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms))
+        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
-    print(f"\n{'variant':8} {'batch':>5} {'median ms':>10} {'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} "
-          f"{'operations':>10} {'us/op':>6}")
+    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'median ms':>10} {'steps/s':>9} "
+          f"{'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
     for r in rows:
-        print(f"{r['variant']:8} {r['batch']:5d} {r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
+        print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
+              f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
               f"{r['operations']:10d} {r['us_per_operation']:6.1f}")
     result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}

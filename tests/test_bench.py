@@ -36,11 +36,16 @@ def _positive(value) -> bool:
 
 
 def test_inference_bench_reports_latency_floors_and_flops():
-    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3", "--profile", "2")
+    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3", "--profile", "2",
+                       "--dit-kernels", "xla", "reduce")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
-    rows = result["rows"]
-    assert [(r["variant"], r["batch"]) for r in rows] == [("tiny", 1), ("tiny", 2)]
-    for r in rows:
+    # Each batch with each DiT attention, on the same weights: the same arithmetic and bytes, other kernels.
+    assert [(r["variant"], r["batch"], r["dit_kernels"]) for r in result["rows"]] == [
+        ("tiny", 1, "xla"), ("tiny", 1, "reduce"), ("tiny", 2, "xla"), ("tiny", 2, "reduce")]
+    for xla, reduce in zip(result["rows"][::2], result["rows"][1::2]):
+        assert (reduce["flops"], reduce["weight_bytes"]) == (xla["flops"], xla["weight_bytes"])
+        assert reduce["operations_by_kind"] != xla["operations_by_kind"]
+    for r in result["rows"]:
         assert all(_positive(r[k]) for k in ("median_ms", "steps_per_s", "flops", "xla_flops", "weight_bytes",
                                                "floor_ms_bytes", "floor_ms_flops"))
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
@@ -63,6 +68,7 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert profile["idle_ms"] == pytest.approx(profile["wall_ms"] - profile["busy_ms"])
     # Twice the batch is twice the arithmetic of one step; the weights read stay the same. XLA counts the
     # DDIM loop's body once, so the counted FLOPs exceed its figure.
+    rows = result["rows"][::2]
     assert all(r["flops"] > r["xla_flops"] for r in rows)
     assert rows[1]["flops"] == pytest.approx(2 * rows[0]["flops"], rel=0.05)
     assert rows[1]["weight_bytes"] == rows[0]["weight_bytes"]
