@@ -63,8 +63,8 @@ job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --di
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions four ways side by side in one process, on the same weights: XLA's matmuls and the "reduce"
 # fusion, each with Triton and cuBLASLt GEMMs.
-job inf_dit_ab  420 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce --gemms xla cublaslt \
---parts --out {out}"
+job inf_dit_ab  300 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce --gemms xla cublaslt \
+--out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
