@@ -202,7 +202,7 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     kernels down to machine code, and counts the kernels by model part. With the XLA DiT, the DiT's 10 DDIM
     steps hold most of them; with the Pallas attention, each of a block's two attentions is one Triton call
     in place of XLA's five or six, and the rest of the program is unchanged; with the "reduce" attention, XLA
-    fuses each into three kernels or fewer; with the matmuls as cuBLASLt calls besides (`--gemms cublaslt`),
+    fuses each into one Triton kernel; with the matmuls as cuBLASLt calls besides (`--gemms cublaslt`),
     their bias, GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16
     tanh that Triton refuses, in an earlier kernel.)"""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
@@ -227,9 +227,9 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     # and the split matmuls' reductions, which XLA had fused into the transposes: 7 fewer (849 counted).
     saved = xla["operations_by_part"]["dit"] - pallas["operations_by_part"]["dit"]
     assert saved >= 7 * blocks * sample_steps, saved
-    # The products and sums: 9 fewer a block (1,618 against 2,708 counted), with no kernel of Pallas's.
-    saved = xla["operations_by_part"]["dit"] - reduce["operations_by_part"]["dit"]
-    assert saved >= 8 * blocks * sample_steps, saved
+    # The products and sums: a block is 13 kernels a step (LayerNorm, matmul and attention fusion for each
+    # attention, its projection, the MLP's two matmuls, GELU, residual), not 22 (1,618 against 2,708 counted).
+    assert reduce["operations_by_part"]["dit"] < 14 * blocks * sample_steps < xla["operations_by_part"]["dit"] - 600
     for part in ("dino", "siglip", "projector", "llm"):
         assert pallas["operations_by_part"][part] == reduce["operations_by_part"][part] == \
             xla["operations_by_part"][part] > 0

@@ -79,8 +79,8 @@ def padded_tokens(tokens: int, kernels: str) -> int:
 class DiT(nn.Module):
     """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
     `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
-    tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: about half the kernels a DDIM step
-    compiles to for an H100); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
+    tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block is 13 kernels a DDIM step
+    compiled for an H100, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
     interpreted off the GPU). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
 
     config: DecoderConfig

@@ -63,9 +63,10 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
 
 def reduced_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, key_length: int | None = None) -> jax.Array:
     """`attention` of (B, T, heads, head_dim) arrays written as broadcast products and sums, in float32, rather
-    than as batched matmuls; keys from `key_length` on are padding. For a few dozen tokens (the DiT's) XLA
-    fuses it into three kernels, scores, softmax and weighted sum, each reading the heads where they lie; the
-    matmul form compiles to five or six for an H100, with the head transposes (bench/gpu_compile.py). Each
+    than as batched matmuls; keys from `key_length` on are padding. For a few dozen tokens (the DiT's), compiled
+    for an H100, XLA fuses the whole attention (and the split-K sum and bias of the projection before it) into
+    one Triton kernel that reads the heads where they lie; the matmul form is five or six kernels with the head
+    transposes (bench/gpu_compile.py). The softmax runs over the last axis, which is what lets it fuse. Each
     product is fused into its sum, never stored, so it is for short sequences only: T x S x head_dim terms
     per head."""
     dtype = q.dtype
