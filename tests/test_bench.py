@@ -229,7 +229,8 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     assert saved >= 7 * blocks * sample_steps, saved
     # The products and sums: a block is 13 kernels a step (LayerNorm, matmul and attention fusion for each
     # attention, its projection, the MLP's two matmuls, GELU, residual), not 22 (1,618 against 2,708 counted).
-    assert reduce["operations_by_part"]["dit"] < 14 * blocks * sample_steps < xla["operations_by_part"]["dit"] - 600
+    assert reduce["operations_by_part"]["dit"] < 14 * blocks * sample_steps
+    assert xla["operations_by_part"]["dit"] > 20 * blocks * sample_steps
     for part in ("dino", "siglip", "projector", "llm"):
         assert pallas["operations_by_part"][part] == reduce["operations_by_part"][part] == \
             xla["operations_by_part"][part] > 0
