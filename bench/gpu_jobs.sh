@@ -31,6 +31,10 @@ job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learne
 job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
+# Unrolled against scanned at batch 8, the one batch both were compiled for an H100 on the CPU: 9,787 against 14,982
+# kernels (BENCHMARKS.md); the scanned row is 2026-12-17's 0.233 s.
+job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
+--out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
