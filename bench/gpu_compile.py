@@ -2,6 +2,7 @@
 
     python bench/gpu_compile.py --variants qwen05b --attention xla cudnn --gemms xla cublaslt  # every DiT kind
     python bench/gpu_compile.py --variants qwen05b --dit-kernels xla --save-hlo hlo/   # keep the programs
+    python bench/gpu_compile.py --variants qwen05b --train --batches 8 --layers unrolled scanned   # training step
 
 (`tiny` does not compile this way: without autotuning XLA finds no valid tile for one of its small matmuls.)
 
@@ -49,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
 from inference import PROMPT_TOKENS, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
+from train_step import bench_config, synthetic_batch  # noqa: E402
 
 # An H100 SXM5 80 GB (compute capability 9.0): the properties XLA's GPU compiler reads to choose fusions,
 # tiles and kernels. cuDNN 9.10 is what the image's CUDA 12 stack carries; XLA asks for >= 8.9 to emit
@@ -121,6 +123,20 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
     return traced.lower().compile()
 
 
+def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train"):
+    """bench/train_step.py's training step (AdamW, no remat) on one `device`, with Triton GEMMs off as the GPU
+    jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
+    from cronus_jax.train.loop import setup
+
+    config = bench_config(variant, stage, batch, scan_layers, None)
+    s = setup(config, devices=[device])
+    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
+    placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
+    state = jax.tree_util.tree_map(placed, jax.eval_shape(s.make_state, params), s.state_shardings)
+    data = abstract_on(jax.eval_shape(lambda: synthetic_batch(stage, s.plan.model_config, batch)), device)
+    return s.step_fn.trace(state, data).lower().compile({"xla_gpu_enable_triton_gemm": False})
+
+
 def count(hlo_text: str) -> dict:
     operations = executed_operations(hlo_text)
     return {"operations": operations["operations"], "operations_by_part": operations_by_part(hlo_text),
@@ -136,10 +152,16 @@ def main() -> None:
     parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
                         help="how the matmuls compile (policy.gemm_compiler_options)")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
+    parser.add_argument("--train", action="store_true",
+                        help="the post-training step instead, at per-device batches --batches, layers as --layers")
+    parser.add_argument("--layers", nargs="+", default=["unrolled"], choices=("unrolled", "scanned"),
+                        help="with --train: each layer stack unrolled, or as one lax.scan (train.scan_layers)")
     parser.add_argument("--save-hlo", default=None, metavar="DIR", help="also write each compiled program's HLO text")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     device = compile_only_gpu()
+    if args.train:
+        return train_rows(args, device)
     rows = []
     for variant in args.variants:
         config = CronusConfig.from_dict(model_preset(variant))
@@ -164,6 +186,29 @@ def main() -> None:
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
               f"{r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
+    result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result), flush=True)
+
+
+def train_rows(args, device: jax.Device) -> None:
+    rows = []
+    for variant, layers, batch in itertools.product(args.variants, args.layers, args.batches):
+        start = time.perf_counter()
+        hlo_text = compile_train_step(variant, batch, device, layers == "scanned").as_text()
+        rows.append({"variant": variant, "stage": "post_train", "per_device_batch": batch, "layers": layers,
+                     "compile_s": time.perf_counter() - start, **count(hlo_text)})
+        if args.save_hlo:
+            Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
+            (Path(args.save_hlo) / f"{variant}_train_b{batch}_{layers}.hlo").write_text(hlo_text)
+        print(json.dumps(rows[-1]), flush=True)
+    parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
+    print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per training step")
+    print(f"{'variant':8} {'batch':>5} {'layers':>8} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
+    for r in rows:
+        print(f"{r['variant']:8} {r['per_device_batch']:5d} {r['layers']:>8} {r['operations']:10d} "
+              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))

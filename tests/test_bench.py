@@ -251,6 +251,25 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,497 against 3,870
 
 
+def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_copies():
+    """`bench/gpu_compile.py --train` compiles the post-training step for an H100 on this CPU: scanned, the layer
+    stacks save each layer's activations into stacked residuals (dynamic-update-slice kernels) that the unrolled
+    step keeps where they were made, so it runs more kernels (tiny: 1,707 against 938; qwen05b at batch 8:
+    14,982 against 9,787, BENCHMARKS.md)."""
+    result = run_bench("gpu_compile.py", "--variants", "tiny", "--train", "--batches", "2", "--layers", "unrolled",
+                       "scanned")
+    assert result["target"] == "NVIDIA H100 80GB HBM3"
+    unrolled, scanned = result["rows"]
+    assert [(r["layers"], r["per_device_batch"]) for r in result["rows"]] == [("unrolled", 2), ("scanned", 2)]
+    for row in result["rows"]:
+        assert sum(row["operations_by_part"].values()) == row["operations"]
+        assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 50  # forward and backward matmuls
+        assert "fusion:__triton_nested_gemm_fusion" not in row["operations_by_kind"]
+    assert scanned["operations"] > 1.5 * unrolled["operations"]
+    for part in ("dino", "siglip", "llm", "dit"):
+        assert scanned["operations_by_part"][part] > unrolled["operations_by_part"][part] > 0
+
+
 def test_train_step_bench_reports_mfu():
     result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2", "--profile", "1")
     (row,) = result["rows"]
