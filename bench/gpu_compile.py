@@ -1,10 +1,12 @@
-"""Compile the control step for an NVIDIA H100 on a machine without one, and count the kernels it would run.
+"""Compile the control step (or, with --train, the training step) for an NVIDIA H100 on a machine without one, and
+count the kernels it would run.
 
     python bench/gpu_compile.py --variants qwen05b --attention xla cudnn --gemms xla cublaslt  # every DiT kind
     python bench/gpu_compile.py --variants qwen05b --dit-kernels xla --save-hlo hlo/   # keep the programs
     python bench/gpu_compile.py --variants qwen05b --train --batches 8 --layers unrolled scanned   # training step
 
-(`tiny` does not compile this way: without autotuning XLA finds no valid tile for one of its small matmuls.)
+(`tiny`'s control step does not compile this way: without autotuning XLA finds no valid tile for one of its small
+matmuls. The training step compiles with Triton GEMMs off, as the GPU jobs run it, at any size.)
 
 XLA can compile for a GPU that is described (a GpuTargetConfigProto) rather than attached; JAX exposes this as
 the compile-only devices of a topology (`jax.experimental.topologies`). The program is the one the card would
