@@ -6,7 +6,7 @@ count the kernels it would run.
     python bench/gpu_compile.py --variants qwen05b --train --batches 8 --layers unrolled scanned   # training step
 
 (`tiny`'s control step does not compile this way: without autotuning XLA finds no valid tile for one of its small
-matmuls. The training step compiles with Triton GEMMs off, as the GPU jobs run it, at any size.)
+matmuls. The training step, with Triton GEMMs off as the GPU jobs run it, compiles for tiny and qwen05b.)
 
 XLA can compile for a GPU that is described (a GpuTargetConfigProto) rather than attached; JAX exposes this as
 the compile-only devices of a topology (`jax.experimental.topologies`). The program is the one the card would
