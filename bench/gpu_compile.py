@@ -47,6 +47,7 @@ from cronus_jax.model import cronus, dit_kernels  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
+from cronus_jax.train.loop import setup  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
@@ -128,8 +129,6 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
 def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train"):
     """bench/train_step.py's training step (AdamW, no remat) on one `device`, with Triton GEMMs off as the GPU
     jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
-    from cronus_jax.train.loop import setup
-
     config = bench_config(variant, stage, batch, scan_layers, None)
     s = setup(config, devices=[device])
     params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
@@ -137,6 +136,14 @@ def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers
     state = jax.tree_util.tree_map(placed, jax.eval_shape(s.make_state, params), s.state_shardings)
     data = abstract_on(jax.eval_shape(lambda: synthetic_batch(stage, s.plan.model_config, batch)), device)
     return s.step_fn.trace(state, data).lower().compile({"xla_gpu_enable_triton_gemm": False})
+
+
+def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
+    """The whole result as one JSON object: the last line printed, and `out`'s contents where given."""
+    result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
+    if out:
+        Path(out).write_text(json.dumps(result, indent=1))
+    print(json.dumps(result), flush=True)
 
 
 def count(hlo_text: str) -> dict:
@@ -163,7 +170,8 @@ def main() -> None:
     args = parser.parse_args()
     device = compile_only_gpu()
     if args.train:
-        return train_rows(args, device)
+        train_rows(args, device)
+        return
     rows = []
     for variant in args.variants:
         config = CronusConfig.from_dict(model_preset(variant))
@@ -188,10 +196,7 @@ def main() -> None:
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
               f"{r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
-    result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    write_result(rows, device, args.out)
 
 
 def train_rows(args, device: jax.Device) -> None:
@@ -211,10 +216,7 @@ def train_rows(args, device: jax.Device) -> None:
     for r in rows:
         print(f"{r['variant']:8} {r['per_device_batch']:5d} {r['layers']:>8} {r['operations']:10d} "
               + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
-    result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    write_result(rows, device, args.out)
 
 
 if __name__ == "__main__":

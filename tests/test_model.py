@@ -449,11 +449,14 @@ def test_reduced_attention_matches_the_matmul_attention_and_its_gradient_with_pa
     k, v = (jax.random.normal(jax.random.key(i), (2, 24, 4, 16)) for i in (1, 2))
     weights = jax.random.normal(jax.random.key(3), q.shape)
 
-    def loss(attend, q, k, v):
-        return jnp.sum(weights * attend(q, k, v))
+    def loss_unpadded(q, k, v):  # the reference sees only the 17 real keys
+        return jnp.sum(weights * attention(q, k[:, :17], v[:, :17]))
 
-    want = jax.value_and_grad(lambda *a: loss(attention, *a[:1], *(x[:, :17] for x in a[1:])), (0, 1, 2))(q, k, v)
-    got = jax.value_and_grad(lambda *a: loss(lambda *b: reduced_attention(*b, key_length=17), *a), (0, 1, 2))(q, k, v)
+    def loss_masked(q, k, v):
+        return jnp.sum(weights * reduced_attention(q, k, v, key_length=17))
+
+    want = jax.value_and_grad(loss_unpadded, (0, 1, 2))(q, k, v)
+    got = jax.value_and_grad(loss_masked, (0, 1, 2))(q, k, v)
     np.testing.assert_allclose(float(got[0]), float(want[0]), rtol=1e-5)
     for got_grad, want_grad in zip(got[1], want[1]):
         np.testing.assert_allclose(np.asarray(got_grad), np.asarray(want_grad), rtol=1e-4, atol=1e-5)
