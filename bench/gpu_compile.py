@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus, dit_kernels  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 
@@ -126,10 +126,12 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
     return traced.lower().compile()
 
 
-def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train"):
-    """bench/train_step.py's training step (AdamW, no remat) on one `device`, with Triton GEMMs off as the GPU
-    jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
-    config = bench_config(variant, stage, batch, scan_layers, None)
+def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train",
+                       remat_policy: str | None = None):
+    """bench/train_step.py's training step (AdamW; each layer rematerialised keeping what `remat_policy` names, or
+    no remat if None) on one `device`, with Triton GEMMs off as the GPU jobs run it: without autotuning XLA finds
+    no Triton tile for some of its matmuls."""
+    config = bench_config(variant, stage, batch, scan_layers, remat_policy)
     s = setup(config, devices=[device])
     params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
     placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
@@ -144,6 +146,13 @@ def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
     if out:
         Path(out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result), flush=True)
+
+
+def planned_memory(compiled) -> dict:
+    """The compiled program's buffer plan, in GiB: its arguments (for a training step, the state and the batch)
+    and its peak, arguments included; what decides whether a batch fits the card before a GPU is lent."""
+    stats = compiled.memory_analysis()
+    return {"argument_gib": stats.argument_size_in_bytes / 2**30, "peak_memory_gib": stats.peak_memory_in_bytes / 2**30}
 
 
 def count(hlo_text: str) -> dict:
@@ -165,6 +174,8 @@ def main() -> None:
                         help="the post-training step instead, at per-device batches --batches, layers as --layers")
     parser.add_argument("--layers", nargs="+", default=["unrolled"], choices=("unrolled", "scanned"),
                         help="with --train: each layer stack unrolled, or as one lax.scan (train.scan_layers)")
+    parser.add_argument("--remat", nargs="+", default=["none"], choices=("none",) + REMAT_POLICIES,
+                        help="with --train: each layer rematerialised keeping what the policy names, or not at all")
     parser.add_argument("--save-hlo", default=None, metavar="DIR", help="also write each compiled program's HLO text")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -201,20 +212,26 @@ def main() -> None:
 
 def train_rows(args, device: jax.Device) -> None:
     rows = []
-    for variant, layers, batch in itertools.product(args.variants, args.layers, args.batches):
+    for variant, layers, remat, batch in itertools.product(args.variants, args.layers, args.remat, args.batches):
         start = time.perf_counter()
-        hlo_text = compile_train_step(variant, batch, device, layers == "scanned").as_text()
+        compiled = compile_train_step(variant, batch, device, layers == "scanned",
+                                      remat_policy=None if remat == "none" else remat)
+        hlo_text = compiled.as_text()
         rows.append({"variant": variant, "stage": "post_train", "per_device_batch": batch, "layers": layers,
-                     "compile_s": time.perf_counter() - start, **count(hlo_text)})
+                     "remat": remat, "compile_s": time.perf_counter() - start,
+                     **planned_memory(compiled), **count(hlo_text)})
         if args.save_hlo:
             Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-            (Path(args.save_hlo) / f"{variant}_train_b{batch}_{layers}.hlo").write_text(hlo_text)
+            (Path(args.save_hlo) / f"{variant}_train_b{batch}_{layers}_{remat}.hlo").write_text(hlo_text)
         print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
-    print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per training step")
-    print(f"{'variant':8} {'batch':>5} {'layers':>8} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
+    print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations and planned peak memory per "
+          "training step")
+    print(f"{'variant':8} {'batch':>5} {'layers':>8} {'remat':>16} {'peak GiB':>8} {'operations':>10} "
+          + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
-        print(f"{r['variant']:8} {r['per_device_batch']:5d} {r['layers']:>8} {r['operations']:10d} "
+        print(f"{r['variant']:8} {r['per_device_batch']:5d} {r['layers']:>8} {r['remat'][:16]:>16} "
+              f"{r['peak_memory_gib']:8.2f} {r['operations']:10d} "
               + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)
 

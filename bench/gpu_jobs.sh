@@ -35,6 +35,10 @@ job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # kernels (BENCHMARKS.md); the scanned row is 2026-12-17's 0.233 s.
 job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
 --out {out}"
+# Unrolled, no remat, at the largest batches an H100 holds: bench/gpu_compile.py --train planned 61.0 and 62.6 GiB
+# peaks at 32 and 48 (77.2 at 64), more than the 75% of the card JAX takes by default (the training jobs take 95%).
+job train_post_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 48 \
+--profile 2 --out {out}"
 job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
@@ -91,7 +95,9 @@ for name in "$@"; do
 done
 for name in "$@"; do
   start=$(date +%s)
-  XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
+  # Training jobs may use 95% of the card; the others keep JAX's default share, which leaves PyTorch's jobs room.
+  case $name in train_*|scal*) fraction=0.95 ;; *) fraction=0.75 ;; esac
+  XLA_CLIENT_MEM_FRACTION=$fraction XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
     > "$results/$name.log" 2>&1
   echo "$name rc=$? seconds=$(( $(date +%s) - start ))" | tee -a "$results/jobs.txt"
 done

@@ -265,6 +265,9 @@ def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_co
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 50  # forward and backward matmuls
         assert "fusion:__triton_nested_gemm_fusion" not in row["operations_by_kind"]
+        # The plan's peak holds the arguments (state and batch) and the activations besides.
+        assert 0 < row["argument_gib"] < row["peak_memory_gib"] < 80
+    assert unrolled["argument_gib"] == scanned["argument_gib"]  # the same state either way
     assert scanned["operations"] > 1.5 * unrolled["operations"]
     for part in ("dino", "siglip", "llm", "dit"):
         assert scanned["operations_by_part"][part] > unrolled["operations_by_part"][part] > 0
