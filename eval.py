@@ -55,6 +55,8 @@ flags.DEFINE_enum("dit_kernels", "xla", list(DIT_KERNELS),
                   "the DiT attentions as XLA's matmuls, XLA's fused products and sums, or Pallas kernels (GPU)")
 flags.DEFINE_enum("attention", "xla", ["xla", "cudnn"], "the backbone's attention: XLA's or cuDNN's (GPU)")
 flags.DEFINE_enum("gemms", "xla", ["xla", "cublaslt"], "the matmuls as XLA's Triton GEMMs or cuBLASLt calls (GPU)")
+flags.DEFINE_enum("graphs", "serial", ["serial", "concurrent"],
+                  "CUDA-graph kernels one after another, or ordered only by the buffers they share (GPU)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
 FLAGS = flags.FLAGS
@@ -132,7 +134,8 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
         execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
         crop_area=FLAGS.crop_area)
     loaded = policy_loop.load_policy(FLAGS.checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
-                                      attention=FLAGS.attention, gemms=FLAGS.gemms)
+                                      attention=FLAGS.attention, gemms=FLAGS.gemms,
+                                      graphs=FLAGS.graphs)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
     return env, policy_loop.learned_policy(loaded, env, FLAGS.camera), FLAGS.checkpoint
 

@@ -111,7 +111,8 @@ def abstract_on(tree, device: jax.Device, dtype=None):
                                                                     sharding=sharding), tree)
 
 
-def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False, gemms: str = "xla"):
+def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False, gemms: str = "xla",
+                 graphs: str = "serial"):
     """`policy.act_step` (the step bench/inference.py times) compiled for `device`, with bf16 weights."""
     config = model.config
     settings = policy.InferenceSettings()
@@ -122,7 +123,7 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
          jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), jnp.int32), jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), bool),
          jax.eval_shape(lambda: jax.random.key(3))), device)
     with dit_kernels.lowering_for_gpu():
-        traced = control_step(model, settings, unroll, gemms).trace(*args)
+        traced = control_step(model, settings, unroll, gemms, graphs).trace(*args)
     return traced.lower().compile()
 
 
@@ -149,10 +150,12 @@ def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
 
 
 def planned_memory(compiled) -> dict:
-    """The compiled program's buffer plan, in GiB: its arguments (for a training step, the state and the batch)
-    and its peak, arguments included; what decides whether a batch fits the card before a GPU is lent."""
+    """The compiled program's buffer plan, in GiB: its arguments (for a training step, the state and the batch),
+    its scratch, and its peak, arguments included; what decides whether a batch fits the card before a GPU is
+    lent."""
     stats = compiled.memory_analysis()
-    return {"argument_gib": stats.argument_size_in_bytes / 2**30, "peak_memory_gib": stats.peak_memory_in_bytes / 2**30}
+    return {"argument_gib": stats.argument_size_in_bytes / 2**30, "temp_gib": stats.temp_size_in_bytes / 2**30,
+            "peak_memory_gib": stats.peak_memory_in_bytes / 2**30}
 
 
 def count(hlo_text: str) -> dict:
@@ -168,10 +171,13 @@ def main() -> None:
     parser.add_argument("--dit-kernels", nargs="+", default=list(DIT_KERNELS), choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
-                        help="how the matmuls compile (policy.gemm_compiler_options)")
+                        help="how the matmuls compile (policy.gpu_compiler_options)")
+    parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
+                        help="how CUDA-graph kernels are ordered (policy.gpu_compiler_options)")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--train", action="store_true",
-                        help="the post-training step instead, at per-device batches --batches, layers as --layers")
+                        help="a training step instead (--stage), at per-device batches --batches, layers as --layers")
+    parser.add_argument("--stage", default="post_train", choices=("pretrain", "post_train"), help="with --train")
     parser.add_argument("--layers", nargs="+", default=["unrolled"], choices=("unrolled", "scanned"),
                         help="with --train: each layer stack unrolled, or as one lax.scan (train.scan_layers)")
     parser.add_argument("--remat", nargs="+", default=["none"], choices=("none",) + REMAT_POLICIES,
@@ -189,24 +195,27 @@ def main() -> None:
         for kernels in args.dit_kernels:
             for attention in args.attention:
                 model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=kernels)
-                for gemms, batch in itertools.product(args.gemms, args.batches):
+                for gemms, graphs, batch in itertools.product(args.gemms, args.graphs, args.batches):
                     start = time.perf_counter()
-                    hlo_text = compile_step(model, batch, device, args.unroll_ddim, gemms).as_text()
+                    compiled = compile_step(model, batch, device, args.unroll_ddim, gemms, graphs)
+                    hlo_text = compiled.as_text()
                     rows.append({"variant": variant, "batch": batch, "dit_kernels": kernels, "attention": attention,
-                                 "gemms": gemms, "unroll_ddim": args.unroll_ddim,
-                                 "compile_s": time.perf_counter() - start, **count(hlo_text)})
+                                 "gemms": gemms, "graphs": graphs, "unroll_ddim": args.unroll_ddim,
+                                 "compile_s": time.perf_counter() - start, **planned_memory(compiled),
+                                 **count(hlo_text)})
                     if args.save_hlo:
                         Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-                        name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}.hlo"
+                        name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}.hlo"
                         (Path(args.save_hlo) / name).write_text(hlo_text)
                     print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per step")
-    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'operations':>10} "
-          + " ".join(f"{p:>9}" for p in parts))
+    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'graphs':>10} {'peak GiB':>8} "
+          f"{'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
-              f"{r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
+              f"{r['graphs']:>10} {r['peak_memory_gib']:8.2f} {r['operations']:10d} "
+              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)
 
 
@@ -214,23 +223,23 @@ def train_rows(args, device: jax.Device) -> None:
     rows = []
     for variant, layers, remat, batch in itertools.product(args.variants, args.layers, args.remat, args.batches):
         start = time.perf_counter()
-        compiled = compile_train_step(variant, batch, device, layers == "scanned",
+        compiled = compile_train_step(variant, batch, device, layers == "scanned", args.stage,
                                       remat_policy=None if remat == "none" else remat)
         hlo_text = compiled.as_text()
-        rows.append({"variant": variant, "stage": "post_train", "per_device_batch": batch, "layers": layers,
+        rows.append({"variant": variant, "stage": args.stage, "per_device_batch": batch, "layers": layers,
                      "remat": remat, "compile_s": time.perf_counter() - start,
                      **planned_memory(compiled), **count(hlo_text)})
         if args.save_hlo:
             Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-            (Path(args.save_hlo) / f"{variant}_train_b{batch}_{layers}_{remat}.hlo").write_text(hlo_text)
+            (Path(args.save_hlo) / f"{variant}_{args.stage}_b{batch}_{layers}_{remat}.hlo").write_text(hlo_text)
         print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations and planned peak memory per "
           "training step")
-    print(f"{'variant':8} {'batch':>5} {'layers':>8} {'remat':>16} {'peak GiB':>8} {'operations':>10} "
+    print(f"{'variant':8} {'stage':>10} {'batch':>5} {'layers':>8} {'remat':>16} {'peak GiB':>8} {'operations':>10} "
           + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
-        print(f"{r['variant']:8} {r['per_device_batch']:5d} {r['layers']:>8} {r['remat'][:16]:>16} "
+        print(f"{r['variant']:8} {r['stage']:>10} {r['per_device_batch']:5d} {r['layers']:>8} {r['remat'][:16]:>16} "
               f"{r['peak_memory_gib']:8.2f} {r['operations']:10d} "
               + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)

@@ -39,7 +39,8 @@ job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # peaks at 32 and 48 (77.2 at 64), more than the 75% of the card JAX takes by default (the training jobs take 95%).
 job train_post_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 48 \
 --profile 2 --out {out}"
-job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 16 32 --out {out}"
+# Stage 1 unrolled, no remat: planned peaks 60.3 and 62.1 GiB at batches 32 and 48 (79.5 at 64, too much).
+job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 32 48 --out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
@@ -60,7 +61,7 @@ job inf_cudnn   110 "" "bench/inference.py --variants qwen05b --batches 1 --atte
 job inf_pallas  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --parts --profile 5 --out {out}"
 # The fewest kernels compiled for an H100 (bench/gpu_compile.py: 2,886 against inf_base's 3,930): both levers.
 job inf_fused   180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
-# And every matmul a cuBLASLt call with its epilogue (policy.gemm_compiler_options): 2,348 kernels compiled for an H100.
+# And every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options): 2,348 kernels compiled for an H100.
 job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions as XLA's fused products and sums over 24 padded tokens (`--dit-kernels reduce`): 2,780 kernels
@@ -73,6 +74,10 @@ job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --di
 # fusion, each with Triton and cuBLASLt GEMMs.
 job inf_dit_ab  300 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce --gemms xla cublaslt \
 --out {out}"
+# The fewest-kernel step with its CUDA graphs serial (XLA's default) and concurrent (`--graphs`: independent
+# kernels, such as DINOv2's and SigLIP's, may run at once), one process, same weights.
+job inf_graphs_ab 240 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
+--gemms cublaslt --graphs serial concurrent --out {out}"
 # llama7b with each DiT attention, one process: 3,998 against 2,908 kernels compiled for an H100.
 job inf_llama_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels xla reduce --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"

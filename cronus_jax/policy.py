@@ -29,17 +29,27 @@ from cronus_jax.weights import store
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
 EXECUTIONS = ("ensemble", "chunk")
 GEMMS = ("xla", "cublaslt")
+GRAPHS = ("serial", "concurrent")
 
 
-def gemm_compiler_options(gemms: str) -> dict[str, bool] | None:
-    """XLA options for how a step's matmuls compile on NVIDIA GPUs (other backends ignore them): "xla", its
-    default (mostly Triton GEMMs, cuBLAS where autotuning picks it), or "cublaslt": every matmul a cuBLASLt
-    call that takes its bias, GELU or residual add as epilogue. Compiled for an H100, "cublaslt" makes a
-    DiT block with the Pallas attention 11 kernels instead of 15, where XLA's Triton GEMMs split the small
-    matmuls' contraction and add the epilogues as kernels of their own (BENCHMARKS.md)."""
+def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial") -> dict[str, Any] | None:
+    """XLA options for how a step compiles on NVIDIA GPUs (other backends ignore them).
+    `gemms`: the matmuls as "xla", its default (mostly Triton GEMMs, cuBLAS where autotuning picks it), or
+    "cublaslt": every matmul a cuBLASLt call that takes its bias, GELU or residual add as epilogue. Compiled for
+    an H100, "cublaslt" makes a DiT block with the Pallas attention 11 kernels instead of 15, where XLA's Triton
+    GEMMs split the small matmuls' contraction and add the epilogues as kernels of their own (BENCHMARKS.md).
+    `graphs`: how the kernels XLA captures as CUDA graphs are ordered. "serial", its default, makes each wait for
+    the one before; "concurrent" orders them only by the buffers they share, so independent work (DINOv2's and
+    SigLIP's layers) can run at once on a card that one small kernel leaves mostly idle. Buffer assignment then
+    reuses fewer temporaries, so the step's scratch memory grows."""
     if gemms not in GEMMS:
         raise ConfigError(f"gemms={gemms!r}; expected one of {', '.join(GEMMS)}.")
-    return {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True} if gemms == "cublaslt" else None
+    if graphs not in GRAPHS:
+        raise ConfigError(f"graphs={graphs!r}; expected one of {', '.join(GRAPHS)}.")
+    options = {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True} if gemms == "cublaslt" else {}
+    if graphs == "concurrent":
+        options["xla_gpu_command_buffer_scheduling_mode"] = "CONCURRENT"
+    return options or None
 
 
 def check_attention(attention: str) -> None:
@@ -201,12 +211,12 @@ class Policy:
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
     `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
-    `gemms`: how the step's matmuls compile on the GPU (`gemm_compiler_options`)."""
+    `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
                  seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla", attention: str = "xla",
-                 gemms: str = "xla"):
+                 gemms: str = "xla", graphs: str = "serial"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
@@ -217,7 +227,7 @@ class Policy:
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
-        self.compiler_options = gemm_compiler_options(gemms)
+        self.compiler_options = gpu_compiler_options(gemms, graphs)
         self._step = jax.jit(self._pure_step, compiler_options=self.compiler_options)
         self.reset()
 

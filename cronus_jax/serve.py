@@ -172,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="'xla', or 'cudnn': the backbone's attention as cuDNN's fused kernel (NVIDIA GPUs)")
     parser.add_argument("--gemms", default="xla",
                         help="'xla', or 'cublaslt': every matmul a cuBLASLt call with its epilogue (NVIDIA GPUs)")
+    parser.add_argument("--graphs", default="serial",
+                        help="'serial', or 'concurrent': CUDA-graph kernels ordered only by the buffers they share, so "
+                             "independent ones run at once (NVIDIA GPUs)")
     args = parser.parse_args(argv)
     from cronus_jax.policy import InferenceSettings, Policy
 
@@ -180,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
                                  horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
     try:
         policy = Policy.load(args.bundle, settings=settings, seed=args.seed, dit_kernels=args.dit_kernels,
-                             attention=args.attention, gemms=args.gemms)
+                             attention=args.attention, gemms=args.gemms,
+                             graphs=args.graphs)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
                                                             "image_size": policy.config.image_size,
                                                             "settings": dataclasses.asdict(policy.settings)})

@@ -40,8 +40,8 @@ def test_inference_bench_reports_latency_floors_and_flops():
                        "--dit-kernels", "xla", "reduce")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
     # Each batch with each DiT attention, on the same weights: the same arithmetic and bytes, other kernels.
-    assert [(r["variant"], r["batch"], r["dit_kernels"]) for r in result["rows"]] == [
-        ("tiny", 1, "xla"), ("tiny", 1, "reduce"), ("tiny", 2, "xla"), ("tiny", 2, "reduce")]
+    assert [(r["variant"], r["batch"], r["dit_kernels"], r["gemms"], r["graphs"]) for r in result["rows"]] == [
+        ("tiny", b, k, "xla", "serial") for b in (1, 2) for k in ("xla", "reduce")]
     for xla, reduce in zip(result["rows"][::2], result["rows"][1::2]):
         assert (reduce["flops"], reduce["weight_bytes"]) == (xla["flops"], xla["weight_bytes"])
         assert reduce["operations_by_kind"] != xla["operations_by_kind"]
@@ -249,6 +249,34 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
     assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,567 against 3,930 (2,348 with cuDNN's attention)
     assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,497 against 3,870
+
+
+def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_apart():
+    """`graphs="concurrent"` (policy.gpu_compiler_options) orders CUDA-graph kernels by the buffers they share. Two
+    independent matmul chains compiled for an H100 on this CPU: serially the second reuses the first's scratch;
+    concurrently each keeps its own, so the plan's scratch doubles. A value XLA does not know is refused."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import gpu_compile
+    import jax
+    import jax.numpy as jnp
+
+    from cronus_jax import policy
+
+    device = gpu_compile.compile_only_gpu()
+    x = jax.ShapeDtypeStruct((256, 1024), jnp.bfloat16, sharding=jax.sharding.SingleDeviceSharding(device))
+
+    def two_chains(a, b):
+        return jnp.tanh(a @ a.T).sum() + jnp.sin(b @ b.T).sum()
+
+    def scratch(options):
+        return jax.jit(two_chains, compiler_options=options).trace(x, x).lower().compile().memory_analysis(
+        ).temp_size_in_bytes
+
+    serial, concurrent = (scratch(policy.gpu_compiler_options(graphs=g)) for g in ("serial", "concurrent"))
+    assert policy.gpu_compiler_options(graphs="serial") is None  # XLA's default, nothing passed
+    assert concurrent == 2 * serial > 0
+    with pytest.raises(Exception, match="'SOMETIMES' is not a valid enum value"):
+        scratch({"xla_gpu_command_buffer_scheduling_mode": "SOMETIMES"})
 
 
 def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_copies():

@@ -16,7 +16,7 @@ import pytest
 
 from cronus_jax import robustness
 from cronus_jax.evaluation import policy_loop
-from cronus_jax.policy import InferenceSettings, Policy, gemm_compiler_options
+from cronus_jax.policy import InferenceSettings, Policy, gpu_compiler_options
 from cronus_jax.sim import rollout
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -169,12 +169,14 @@ class StillEnv(NamedTuple):
         return state
 
 
-def test_gemms_reach_the_rollout_compile(bundle):
-    """`eval.py --gemms cublaslt`: the learned policy carries the Policy's compiler options, and the rollout's
-    jit compiles with its policy's options (a bad value fails that compile; CPU compiles ignore good ones)."""
-    loop = policy_loop.learned_policy(Policy.load(bundle, gemms="cublaslt"), _env())
-    assert loop.compiler_options == gemm_compiler_options("cublaslt") == {
-        "xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True}
+def test_gemms_and_graphs_reach_the_rollout_compile(bundle):
+    """`eval.py --gemms cublaslt --graphs concurrent`: the learned policy carries the Policy's compiler options,
+    and the rollout's jit compiles with its policy's options (a bad value fails that compile; CPU compiles ignore
+    good ones)."""
+    loop = policy_loop.learned_policy(Policy.load(bundle, gemms="cublaslt", graphs="concurrent"), _env())
+    assert loop.compiler_options == gpu_compiler_options("cublaslt", "concurrent") == {
+        "xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True,
+        "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
     assert policy_loop.learned_policy(Policy.load(bundle), _env()).compiler_options is None
     trials = {"trial_id": jnp.arange(2), "episode_steps": jnp.full((2,), 3)}
     good = dataclasses.replace(rollout.random_policy(), compiler_options=loop.compiler_options)
@@ -220,7 +222,7 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_pa
     cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, "--benchmark", "simplerenv_or",
            "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate", "--trials_per_task", "2",
            "--max_steps", "4", "--batch_size", "4", "--out", str(out), "--videos", "1", "--video_format", "gif",
-           "--gemms", "cublaslt", "--progress=false"]
+           "--gemms", "cublaslt", "--graphs", "concurrent", "--progress=false"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=ROOT,
                           env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert done.returncode == 0, done.stderr[-3000:]

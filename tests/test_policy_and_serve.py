@@ -138,6 +138,8 @@ def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
     assert "execution='chunky'; expected one of ('ensemble', 'chunk')" in capsys.readouterr().err
     assert main(["--bundle", str(bundle), "--gemms", "cublas"]) == 2
     assert capsys.readouterr().err == "error: gemms='cublas'; expected one of xla, cublaslt.\n"
+    assert main(["--bundle", str(bundle), "--graphs", "parallel"]) == 2
+    assert capsys.readouterr().err == "error: graphs='parallel'; expected one of serial, concurrent.\n"
     assert main(["--bundle", str(bundle), "--attention", "flash"]) == 2
     assert capsys.readouterr().err == "error: attention='flash'; expected one of xla, cudnn.\n"
     if jax.default_backend() != "gpu":  # cuDNN's attention would otherwise fail at compile, naming no flag
