@@ -102,7 +102,8 @@ for name in "$@"; do
   start=$(date +%s)
   # Training jobs may use 95% of the card; the others keep JAX's default share, which leaves PyTorch's jobs room.
   case $name in train_*|scal*) fraction=0.95 ;; *) fraction=0.75 ;; esac
-  XLA_CLIENT_MEM_FRACTION=$fraction XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
+  export XLA_CLIENT_MEM_FRACTION=$fraction XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction
+  XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
     > "$results/$name.log" 2>&1
   echo "$name rc=$? seconds=$(( $(date +%s) - start ))" | tee -a "$results/jobs.txt"
 done

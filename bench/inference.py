@@ -203,8 +203,8 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str]] = (("xla", "xla", "xla", "serial"),),
                   profile_steps: int = 0) -> list[dict]:
-    """Rows for each batch and each (attention, dit_kernels, gemms, graphs) of `kernel_choices`, all on the same random
-    weights drawn once (the choices share one parameter tree), so a lever and its baseline are compared in
+    """Rows for each batch and each (attention, dit_kernels, gemms, graphs) of `kernel_choices`, all on the same
+    random weights drawn once (the choices share one parameter tree), so a lever and its baseline are compared in
     one process on one card."""
     config = CronusConfig.from_dict(model_preset(variant))
     models = {(attention, dit_kernels): cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention,
@@ -228,8 +228,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         start = time.perf_counter()
         compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
         compile_s = time.perf_counter() - start
-        print(f"# {variant} batch {batch} ({attention}, {dit_kernels}, {gemms}, {graphs}): compiled in {compile_s:.1f} s",
-              file=sys.stderr, flush=True)
+        print(f"# {variant} batch {batch} ({attention}, {dit_kernels}, {gemms}, {graphs}): "
+              f"compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         xla_flops = float(cost.get("flops", float("nan")))
@@ -279,7 +279,8 @@ def main() -> None:
     parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
                         help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
-                        help="concurrent: CUDA-graph kernels ordered only by shared buffers (policy.gpu_compiler_options)")
+                        help="concurrent: CUDA-graph kernels ordered only by the buffers they share "
+                             "(policy.gpu_compiler_options)")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -293,10 +294,11 @@ def main() -> None:
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
-    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'median ms':>10} {'steps/s':>9} "
-          f"{'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
+    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'median ms':>10} "
+          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
     for r in rows:
-        print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} {r['graphs']:>10} "
+        print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
+              f"{r['graphs']:>10} "
               f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
               f"{r['operations']:10d} {r['us_per_operation']:6.1f}")
