@@ -53,7 +53,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations  # noqa: E402
 from inference import PROMPT_TOKENS, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
-from train_step import bench_config, synthetic_batch  # noqa: E402
+from train_step import bench_config, compiled_memory_gib, synthetic_batch  # noqa: E402
 
 # An H100 SXM5 80 GB (compute capability 9.0): the properties XLA's GPU compiler reads to choose fusions,
 # tiles and kernels. cuDNN 9.10 is what the image's CUDA 12 stack carries; XLA asks for >= 8.9 to emit
@@ -154,8 +154,10 @@ def planned_memory(compiled) -> dict:
     its scratch, and its peak, arguments included; what decides whether a batch fits the card before a GPU is
     lent."""
     stats = compiled.memory_analysis()
+    # On a GPU the scratch is one allocation beside the arguments and the outputs not donated into them. With
+    # serial CUDA graphs that sum is XLA's own peak; with concurrent ones XLA's peak leaves the scratch out.
     return {"argument_gib": stats.argument_size_in_bytes / 2**30, "temp_gib": stats.temp_size_in_bytes / 2**30,
-            "peak_memory_gib": stats.peak_memory_in_bytes / 2**30}
+            "peak_memory_gib": compiled_memory_gib(stats)}
 
 
 def count(hlo_text: str) -> dict:

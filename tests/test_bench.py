@@ -268,13 +268,22 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
     def two_chains(a, b):
         return jnp.tanh(a @ a.T).sum() + jnp.sin(b @ b.T).sum()
 
+    def compiled(options):
+        return jax.jit(two_chains, compiler_options=options).trace(x, x).lower().compile()
+
     def scratch(options):
-        return jax.jit(two_chains, compiler_options=options).trace(x, x).lower().compile().memory_analysis(
-        ).temp_size_in_bytes
+        return compiled(options).memory_analysis().temp_size_in_bytes
 
     serial, concurrent = (scratch(policy.gpu_compiler_options(graphs=g)) for g in ("serial", "concurrent"))
     assert policy.gpu_compiler_options(graphs="serial") is None  # XLA's default, nothing passed
     assert concurrent == 2 * serial > 0
+    # The plan's peak is the inputs, the scalar output and the scratch, in both modes: serially it is XLA's own
+    # figure; concurrently XLA's leaves the scratch out.
+    inputs = 2 * 256 * 1024 * 2
+    for options, temp in ((None, serial), (policy.gpu_compiler_options(graphs="concurrent"), concurrent)):
+        plan = gpu_compile.planned_memory(compiled(options))
+        assert plan["peak_memory_gib"] * 2**30 == inputs + 2 + temp
+    assert compiled(None).memory_analysis().peak_memory_in_bytes == inputs + 2 + serial
     with pytest.raises(Exception, match="'SOMETIMES' is not a valid enum value"):
         scratch({"xla_gpu_command_buffer_scheduling_mode": "SOMETIMES"})
 
