@@ -80,6 +80,10 @@ job inf_graphs_ab 240 "" "bench/inference.py --variants qwen05b --batches 1 --di
 --gemms cublaslt --graphs serial concurrent --out {out}"
 # llama7b with each DiT attention, one process: 3,998 against 2,908 kernels compiled for an H100.
 job inf_llama_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels xla reduce --out {out}"
+# llama7b's fewest-kernel step, CUDA graphs serial and concurrent: 2,382 kernels compiled for an H100 (4,290 ran on
+# the H200 with XLA's DiT, attention and GEMMs).
+job inf_llama_lt 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
+--gemms cublaslt --graphs serial concurrent --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
