@@ -68,6 +68,10 @@ job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit
 # compiled for an H100 against inf_base's 3,870; with the cuDNN backbone and cuBLASLt GEMMs besides, the fewest.
 job inf_reduce  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --parts --profile 5 \
 --out {out}"
+# Unrolled, keeping the weight matmuls' outputs: batches 64 and 96 plan 47.4 and 61.1 GiB (gpu_compile.py --train
+# --remat dots_with_no_batch_dims_saveable), twice the batch that fits without remat.
+job train_remat_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 96 \
+--remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions four ways side by side in one process, on the same weights: XLA's matmuls and the "reduce"
