@@ -72,6 +72,9 @@ job inf_reduce  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-
 # --remat dots_with_no_batch_dims_saveable), twice the batch that fits without remat.
 job train_remat_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
+# Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
+job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
+--remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions four ways side by side in one process, on the same weights: XLA's matmuls and the "reduce"
