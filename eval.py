@@ -134,8 +134,7 @@ def build_policy(env_task: Any) -> tuple[Any, Any, str]:
         execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
         crop_area=FLAGS.crop_area)
     loaded = policy_loop.load_policy(FLAGS.checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
-                                      attention=FLAGS.attention, gemms=FLAGS.gemms,
-                                      graphs=FLAGS.graphs)
+                                      attention=FLAGS.attention, gemms=FLAGS.gemms, graphs=FLAGS.graphs)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
     return env, policy_loop.learned_policy(loaded, env, FLAGS.camera), FLAGS.checkpoint
 

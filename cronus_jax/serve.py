@@ -183,8 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                                  horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
     try:
         policy = Policy.load(args.bundle, settings=settings, seed=args.seed, dit_kernels=args.dit_kernels,
-                             attention=args.attention, gemms=args.gemms,
-                             graphs=args.graphs)
+                             attention=args.attention, gemms=args.gemms, graphs=args.graphs)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
                                                             "image_size": policy.config.image_size,
                                                             "settings": dataclasses.asdict(policy.settings)})
