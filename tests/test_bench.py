@@ -247,8 +247,13 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     saved = reduce["operations_by_part"]["dit"] - reduce_lt["operations_by_part"]["dit"]
     assert saved >= blocks * sample_steps, saved
     assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
-    assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,567 against 3,930 (2,348 with cuDNN's attention)
-    assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,497 against 3,870
+    assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,439 against 3,869 (2,220 with cuDNN's attention)
+    assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,398 against 3,869
+    # DINOv2's 261 tokens run padded to 264 (vision.padded_token_count), so no block pads its four matmul inputs
+    # for cuBLAS: 245 kernels in 24 blocks, where padding each input took 337. And the "reduce" DiT's action
+    # embedder is a fused sum, not a cuBLAS call with its operands padded: 1,378 kernels, not 1,408.
+    assert reduce_lt["operations_by_part"]["dino"] < 11 * 24
+    assert reduce_lt["operations_by_part"]["dit"] < (11 * blocks + 7) * sample_steps
 
 
 def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_apart():

@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
-from cronus_jax.model.vision import AttentionPool, FusedFeaturizer, ViT  # noqa: E402
+from cronus_jax.model.vision import AttentionPool, FusedFeaturizer, ViT, padded_token_count  # noqa: E402
 
 WIDTH, DEPTH, HEADS, MLP = 32, 3, 2, 64
 IMAGE, PATCH = 224, 14
@@ -268,8 +268,11 @@ def test_hf_does_not_interpolate_positions(dino, siglip):
 
 
 def test_dino_matches_hf(dino, pixels):
+    """Also the padded blocks: 2 images x 261 tokens are not a multiple of 8 rows, so ours run on 264 tokens
+    with the last three masked out of every attention."""
     _, params, (hs, last, _) = dino
     prefix = 1 + REGISTERS
+    assert padded_token_count(BATCH, prefix + NUM_PATCHES) == prefix + NUM_PATCHES + 3
     feat, feat_last, normed, _ = _run_ours(DINO_CFG, params, jnp.asarray(pixels))
     assert feat.shape == (BATCH, NUM_PATCHES, WIDTH)
     _close("dino block -2 patches", feat, hs[-2][:, prefix:])

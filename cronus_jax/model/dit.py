@@ -42,6 +42,23 @@ class TimestepEmbedder(nn.Module):
         return nn.Dense(self.width, dtype=self.dtype, kernel_init=dense_init, name="fc2")(x)
 
 
+class SummedDense(nn.Dense):
+    """`nn.Dense` (same parameters, same result) as a broadcast product and a sum in float32: the action embedder
+    under `kernels="reduce"`. Compiled for an H100, its matmul over the 7 action dimensions is a cuBLAS call and
+    two kernels padding the actions and the weights to 8, every DDIM step; the sum fuses into the token
+    assembly instead (bench/gpu_compile.py: 30 fewer kernels a step of the sampler's 10). The final layer, a sum
+    over the width into 7, keeps its matmul: as a sum, XLA fuses it with the DDIM update into one Triton kernel
+    that no longer takes the schedule's gathers, and the step gains kernels."""
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (inputs.shape[-1], self.features), self.param_dtype)
+        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+        x = inputs.astype(self.dtype).astype(jnp.float32)
+        y = jnp.sum(x[..., :, None] * kernel.astype(self.dtype).astype(jnp.float32), axis=-2)
+        return (y + bias.astype(self.dtype).astype(jnp.float32)).astype(self.dtype)
+
+
 class DiTBlock(nn.Module):
     config: DecoderConfig
     dtype: Dtype = jnp.float32
@@ -122,7 +139,8 @@ class DiT(nn.Module):
         padded = self.kernels != "xla" and not self.is_initializing()
         if self.kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)
-        actions = nn.Dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
+        action_dense = SummedDense if self.kernels == "reduce" else nn.Dense
+        actions = action_dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
             noisy_actions.astype(self.dtype))
         if step_embeddings is None:
             step_embeddings = TimestepEmbedder(c.width, self.dtype, name="timestep_embedder")(t)

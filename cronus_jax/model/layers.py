@@ -29,14 +29,16 @@ def check_remat(remat: bool | str) -> None:
         raise ValueError(f"remat {remat!r}; expected True, False or one of {REMAT_POLICIES}.")
 
 
-def rematerialized(layer: type[nn.Module], remat: bool | str) -> type[nn.Module]:
+def rematerialized(layer: type[nn.Module], remat: bool | str, static_argnums: tuple[int, ...] = ()
+                   ) -> type[nn.Module]:
     """`layer`, or with `remat` (True, or a name in REMAT_POLICIES) the same layer recomputed in the backward
-    pass instead of kept in memory."""
+    pass instead of kept in memory. `static_argnums`: its call's arguments that are Python values, not arrays
+    (1 is the first after the module)."""
     check_remat(remat)
     if remat is False:
         return layer
     policy = None if remat in (True, "nothing_saveable") else getattr(jax.checkpoint_policies, remat)
-    return nn.remat(layer, policy=policy)
+    return nn.remat(layer, policy=policy, static_argnums=static_argnums)
 
 
 def layer_norm(eps: float, dtype: Dtype, name: str, affine: bool = True) -> nn.LayerNorm:
@@ -47,18 +49,23 @@ def layer_norm(eps: float, dtype: Dtype, name: str, affine: bool = True) -> nn.L
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | None = None,
-              is_causal: bool = False, implementation: str = "xla") -> jax.Array:
+              is_causal: bool = False, implementation: str = "xla", key_length: int | None = None) -> jax.Array:
     """Scaled dot-product attention on (B, T, heads, head_dim) arrays; K/V may have fewer heads (GQA).
 
     `implementation`: "xla" (any backend; the softmax runs in float32) or "cudnn" (NVIDIA GPUs only,
     bf16/fp16: cuDNN's fused flash-attention kernel). `jax.nn.dot_product_attention` itself defaults to
-    XLA's, so the fused kernel is only used when asked for.
+    XLA's, so the fused kernel is only used when asked for. `key_length`: the keys from it on are padding
+    (given to both implementations as every sequence's length, not as a mask).
     """
     if implementation == "cudnn" and mask is not None:
         # cuDNN takes the mask as a bias spanning both sequence axes; a key-padding mask (B, 1, 1, S) was
         # refused ("Bias must have same seq length as QKV", H100, jax 0.11.2).
         mask = jnp.broadcast_to(mask, mask.shape[:-2] + (q.shape[1], k.shape[1]))
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, implementation=implementation)
+    lengths = None
+    if key_length is not None and key_length < k.shape[1]:
+        lengths = jnp.full((k.shape[0],), key_length, jnp.int32)
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, is_causal=is_causal, key_value_seq_lengths=lengths,
+                                        implementation=implementation)
 
 
 def reduced_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, key_length: int | None = None) -> jax.Array:
@@ -161,7 +168,7 @@ class MultiHeadAttention(nn.Module):
         """Cross-attention when given `context` tokens, or their keys and values already projected by `kv` (a
         sampler's step-invariant condition, see `dit.DiT.cross_keys_values`): (keys, values), each (B, C, heads,
         head_dim), or for "pallas" the fused (B, C, 2 x width). `key_length`: for "reduce" and "pallas", the keys
-        past it are padding."""
+        past it are padding (for "xla" and "cudnn" too)."""
         b, t, width = x.shape
         head_dim = width // self.heads
 
@@ -191,7 +198,7 @@ class MultiHeadAttention(nn.Module):
         if self.attention_impl == "reduce":
             out = reduced_attention(q, k, v, key_length=key_length)
         else:
-            out = attention(q, k, v, implementation=self.attention_impl)
+            out = attention(q, k, v, implementation=self.attention_impl, key_length=key_length)
         out = out.reshape(b, t, width)
         return dense(width, "proj")(out)
 

@@ -15,13 +15,22 @@ from cronus_jax.model.layers import (Dtype, LayerScale, Mlp, MultiHeadAttention,
                                      rematerialized, run_layers)
 
 
+def padded_token_count(images: int, tokens: int) -> int:
+    """The token count a ViT's blocks run on: `tokens`, or the next multiple of 8 where images x tokens rows are
+    not one. cuBLAS takes bf16 matmuls in row multiples of 8; on DINOv2's 261 tokens at batch 1, compiled for
+    an H100, XLA pads each of a block's four matmul inputs in a kernel of its own (bench/gpu_compile.py).
+    Training batches are multiples of 8 already."""
+    return tokens if images * tokens % 8 == 0 else -(-tokens // 8) * 8
+
+
 class ViTBlock(nn.Module):
     config: ViTConfig
     dtype: Dtype = jnp.float32
     attention_impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, key_length: int | None = None) -> jax.Array:
+        """`key_length`: the tokens from it on are padding (`padded_token_count`): no token attends to them."""
         c = self.config
 
         def residual(y: jax.Array, name: str) -> jax.Array:
@@ -29,7 +38,7 @@ class ViTBlock(nn.Module):
 
         h = layer_norm(c.norm_eps, self.dtype, "norm1")(x)
         attn = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")
-        x = x + residual(attn(h), "ls1")
+        x = x + residual(attn(h, key_length=key_length), "ls1")
         h = layer_norm(c.norm_eps, self.dtype, "norm2")(x)
         return x + residual(Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h), "ls2")
 
@@ -91,14 +100,19 @@ class ViT(nn.Module):
             prefix = jnp.concatenate(prefix, axis=1).astype(x.dtype)
             x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
 
-        block = rematerialized(ViTBlock, self.remat)
+        tokens = x.shape[1]
+        padded = padded_token_count(n, tokens)
+        x = jnp.pad(x, ((0, 0), (0, padded - tokens), (0, 0)))
+        key_length = tokens if padded > tokens else None
+
+        block = rematerialized(ViTBlock, self.remat, static_argnums=(2,))
         blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
         scan = self.scan_layers and not self.is_initializing()
         split = c.feature_block % c.depth + 1
-        x = run_layers(blocks[:split], x, scan=scan)
-        feature = x[:, c.num_prefix_tokens:]
-        x = run_layers(blocks[split:], x, scan=scan)
-        x = layer_norm(c.norm_eps, self.dtype, "norm")(x)
+        x = run_layers(blocks[:split], x, key_length, scan=scan)
+        feature = x[:, c.num_prefix_tokens:tokens]
+        x = run_layers(blocks[split:], x, key_length, scan=scan)
+        x = layer_norm(c.norm_eps, self.dtype, "norm")(x[:, :tokens])
         if c.attention_pool:
             AttentionPool(c, self.dtype, self.attention_impl, name="attn_pool")(x)
         return feature
