@@ -32,6 +32,8 @@ import argparse  # noqa: E402
 import importlib.metadata  # noqa: E402
 import itertools  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
+import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -50,7 +52,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hlo_launches import executed_operations  # noqa: E402
+from hlo_launches import executed_operations, parse_computations  # noqa: E402
 from inference import PROMPT_TOKENS, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
 from train_step import bench_config, compiled_memory_gib, synthetic_batch  # noqa: E402
@@ -112,7 +114,7 @@ def abstract_on(tree, device: jax.Device, dtype=None):
 
 
 def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False, gemms: str = "xla",
-                 graphs: str = "serial"):
+                 graphs: str = "serial", dots: str = "separate"):
     """`policy.act_step` (the step bench/inference.py times) compiled for `device`, with bf16 weights."""
     config = model.config
     settings = policy.InferenceSettings()
@@ -123,7 +125,7 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
          jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), jnp.int32), jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), bool),
          jax.eval_shape(lambda: jax.random.key(3))), device)
     with dit_kernels.lowering_for_gpu():
-        traced = control_step(model, settings, unroll, gemms, graphs).trace(*args)
+        traced = control_step(model, settings, unroll, gemms, graphs, dots).trace(*args)
     return traced.lower().compile()
 
 
@@ -160,10 +162,39 @@ def planned_memory(compiled) -> dict:
             "peak_memory_gib": compiled_memory_gib(stats)}
 
 
+DTYPE_BYTES = {"bf16": 2, "f16": 2, "f32": 4, "s32": 4, "u32": 4, "s8": 1, "u8": 1, "pred": 1, "f64": 8, "s64": 8}
+ENTRY_FUSION = re.compile(r"^\s*%[\w.\-]+ = (\w+)\[([\d,]*)\]\S* fusion\(([^)]*)\), kind=kLoop, calls=%([\w.\-]+)")
+ROOT_CONCATENATE = re.compile(r"^\s*ROOT %[\w.\-]+ = \S+ concatenate\(")
+
+
+def argument_concatenations(hlo_text: str) -> dict:
+    """The step's kernels that only concatenate its arguments (XLA's dot merger joining weight matrices, `dots=
+    "merged"`): each call copies those weights. -> {"count": kernels, "gib": what they write, GiB}."""
+    entry, computations = parse_computations(hlo_text)
+    parameters = {name for name, opcode, _ in computations[entry] if opcode == "parameter"}
+    concatenating, current = set(), None
+    for line in hlo_text.splitlines():
+        header = re.match(r"^%([\w.\-]+) ", line)
+        current = header.group(1) if header else current
+        if ROOT_CONCATENATE.match(line):
+            concatenating.add(current)
+    entry_text = hlo_text.split("\nENTRY ", 1)[1].split("\n}", 1)[0]
+    count, written = 0, 0
+    for line in entry_text.splitlines():
+        match = ENTRY_FUSION.match(line)
+        if not match or match.group(4) not in concatenating:
+            continue
+        operands = re.findall(r"%([\w.\-]+)", match.group(3))
+        if operands and all(o in parameters for o in operands):
+            count += 1
+            written += DTYPE_BYTES[match.group(1)] * math.prod(int(d) for d in match.group(2).split(",") if d)
+    return {"count": count, "gib": written / 2**30}
+
+
 def count(hlo_text: str) -> dict:
     operations = executed_operations(hlo_text)
     return {"operations": operations["operations"], "operations_by_part": operations_by_part(hlo_text),
-            "operations_by_kind": operations["by_kind"]}
+            "operations_by_kind": operations["by_kind"], "argument_concatenations": argument_concatenations(hlo_text)}
 
 
 def main() -> None:
@@ -176,6 +207,8 @@ def main() -> None:
                         help="how the matmuls compile (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
                         help="how CUDA-graph kernels are ordered (policy.gpu_compiler_options)")
+    parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
+                        help="whether XLA merges matmuls that share an input (policy.gpu_compiler_options)")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--train", action="store_true",
                         help="a training step instead (--stage), at per-device batches --batches, layers as --layers")
@@ -197,27 +230,27 @@ def main() -> None:
         for kernels in args.dit_kernels:
             for attention in args.attention:
                 model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=kernels)
-                for gemms, graphs, batch in itertools.product(args.gemms, args.graphs, args.batches):
+                for gemms, graphs, dots, batch in itertools.product(args.gemms, args.graphs, args.dots, args.batches):
                     start = time.perf_counter()
-                    compiled = compile_step(model, batch, device, args.unroll_ddim, gemms, graphs)
+                    compiled = compile_step(model, batch, device, args.unroll_ddim, gemms, graphs, dots)
                     hlo_text = compiled.as_text()
                     rows.append({"variant": variant, "batch": batch, "dit_kernels": kernels, "attention": attention,
-                                 "gemms": gemms, "graphs": graphs, "unroll_ddim": args.unroll_ddim,
+                                 "gemms": gemms, "graphs": graphs, "dots": dots, "unroll_ddim": args.unroll_ddim,
                                  "compile_s": time.perf_counter() - start, **planned_memory(compiled),
                                  **count(hlo_text)})
                     if args.save_hlo:
                         Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-                        name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}.hlo"
+                        name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}_{dots}.hlo"
                         (Path(args.save_hlo) / name).write_text(hlo_text)
                     print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per step")
-    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'graphs':>10} {'peak GiB':>8} "
-          f"{'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
+    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'graphs':>10} {'dots':>8} "
+          f"{'peak GiB':>8} {'copied GiB':>10} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
-              f"{r['graphs']:>10} {r['peak_memory_gib']:8.2f} {r['operations']:10d} "
-              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
+              f"{r['graphs']:>10} {r['dots']:>8} {r['peak_memory_gib']:8.2f} "
+              f"{r['argument_concatenations']['gib']:10.2f} {r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)
 
 

@@ -91,6 +91,11 @@ job inf_llama_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit
 # the H200 with XLA's DiT, attention and GEMMs).
 job inf_llama_lt 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --graphs serial concurrent --out {out}"
+# XLA's dot merger copies the weights it joins every step (3.0 GiB written a llama7b step, 0.46 GiB qwen05b:
+# bench/gpu_compile.py's argument_concatenations); `--dots separate`, the default since 2026-12-21, keeps the matmuls
+# apart. Both ways, the fewest-kernel step, one process per variant's weights.
+job inf_dots_ab 420 "" "bench/inference.py --variants llama7b qwen05b --batches 1 --dit-kernels reduce \
+--attention cudnn --gemms cublaslt --dots separate merged --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

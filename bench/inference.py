@@ -180,11 +180,11 @@ def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens:
 
 
 def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, unroll: bool, gemms: str = "xla",
-                 graphs: str = "serial"):
+                 graphs: str = "serial", dots: str = "separate"):
     """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
-    its matmuls and CUDA graphs compiled as `gemms` and `graphs` say (`policy.gpu_compiler_options`)."""
+    its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`policy.gpu_compiler_options`)."""
     return jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
-                   donate_argnums=(1,), compiler_options=policy.gpu_compiler_options(gemms, graphs))
+                   donate_argnums=(1,), compiler_options=policy.gpu_compiler_options(gemms, graphs, dots))
 
 
 def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, options: dict | None
@@ -201,22 +201,22 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
-                  kernel_choices: list[tuple[str, str, str, str]] = (("xla", "xla", "xla", "serial"),),
+                  kernel_choices: list[tuple[str, str, str, str, str]] = (("xla", "xla", "xla", "serial", "separate"),),
                   profile_steps: int = 0) -> list[dict]:
-    """Rows for each batch and each (attention, dit_kernels, gemms, graphs) of `kernel_choices`, all on the same
+    """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots) of `kernel_choices`, all on the same
     random weights drawn once (the choices share one parameter tree), so a lever and its baseline are compared in
     one process on one card."""
     config = CronusConfig.from_dict(model_preset(variant))
     models = {(attention, dit_kernels): cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention,
                                                          dit_kernels=dit_kernels)
-              for attention, dit_kernels, _, _ in kernel_choices}
+              for attention, dit_kernels, *_ in kernel_choices}
     start = time.perf_counter()
     params = jax.block_until_ready(random_params(next(iter(models.values())), jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(params, config, 2)
     streamed_bytes = used_weight_bytes(params, config, 2, dit_reads=config.diffusion.sample_steps)
     rows = []
-    for batch, (attention, dit_kernels, gemms, graphs) in itertools.product(batches, kernel_choices):
+    for batch, (attention, dit_kernels, gemms, graphs, dots) in itertools.product(batches, kernel_choices):
         model = models[attention, dit_kernels]
         s = config.image_size
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
@@ -224,11 +224,11 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
         settings = policy.InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
         state = policy.act_init(batch, config, 7, settings)
-        step = control_step(model, settings, unroll, gemms, graphs)
+        step = control_step(model, settings, unroll, gemms, graphs, dots)
         start = time.perf_counter()
         compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
         compile_s = time.perf_counter() - start
-        print(f"# {variant} batch {batch} ({attention}, {dit_kernels}, {gemms}, {graphs}): "
+        print(f"# {variant} batch {batch} ({attention}, {dit_kernels}, {gemms}, {graphs}, {dots}): "
               f"compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
@@ -243,7 +243,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         times = timed(run, params, images, ids, mask, jax.random.key(3), iters=iters)
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
-                     "dit_kernels": dit_kernels, "gemms": gemms, "graphs": graphs,
+                     "dit_kernels": dit_kernels, "gemms": gemms, "graphs": graphs, "dots": dots,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(params, config, batch),
@@ -256,7 +256,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "peak_memory_gib": peak_memory_gib()})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters,
-                                          policy.gpu_compiler_options(gemms, graphs)))
+                                          policy.gpu_compiler_options(gemms, graphs, dots)))
         rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
                                        compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
@@ -271,7 +271,7 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=30)
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
-    # Several values of these four: every combination, each a row, on the same weights in this one process.
+    # Several values of these five: every combination, each a row, on the same weights in this one process.
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS,
                         help="cudnn: the backbone's attentions as cuDNN's fused kernel")
     parser.add_argument("--dit-kernels", nargs="+", default=["xla"], choices=DIT_KERNELS,
@@ -281,6 +281,9 @@ def main() -> None:
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
                         help="concurrent: CUDA-graph kernels ordered only by the buffers they share "
                              "(policy.gpu_compiler_options)")
+    parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
+                        help="merged: XLA's dot merger, which copies the weights it joins every step "
+                             "(policy.gpu_compiler_options)")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -289,16 +292,17 @@ def main() -> None:
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
-        choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs))
+        choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs, args.dots))
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
-    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'median ms':>10} "
+    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
+          f"{'median ms':>10} "
           f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
-              f"{r['graphs']:>10} "
+              f"{r['graphs']:>10} {r['dots']:>8} "
               f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
               f"{r['operations']:10d} {r['us_per_operation']:6.1f}")

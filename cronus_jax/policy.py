@@ -30,9 +30,10 @@ PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs 
 EXECUTIONS = ("ensemble", "chunk")
 GEMMS = ("xla", "cublaslt")
 GRAPHS = ("serial", "concurrent")
+DOTS = ("separate", "merged")
 
 
-def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial") -> dict[str, Any] | None:
+def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str = "separate") -> dict[str, Any]:
     """XLA options for how a step compiles on NVIDIA GPUs (other backends ignore them).
     `gemms`: the matmuls as "xla", its default (mostly Triton GEMMs, cuBLAS where autotuning picks it), or
     "cublaslt": every matmul a cuBLASLt call that takes its bias, GELU or residual add as epilogue. Compiled for
@@ -41,15 +42,23 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial") -> dict[str
     `graphs`: how the kernels XLA captures as CUDA graphs are ordered. "serial", its default, makes each wait for
     the one before; "concurrent" orders them only by the buffers they share, so independent work (DINOv2's and
     SigLIP's layers) can run at once on a card that one small kernel leaves mostly idle. Buffer assignment then
-    reuses fewer temporaries, so the step's scratch memory grows."""
+    reuses fewer temporaries, so the step's scratch memory grows.
+    `dots`: "separate" keeps matmuls that share an input apart; "merged" is XLA's default, whose dot merger joins
+    them (the LLM's q, k and v projections; qwen05b's gate and up) by concatenating their weights. The weights
+    are the step's arguments, so that concatenation copies them on every call: 3.2 GB a llama7b step, read and
+    written again, beside the 14 GB it reads once (bench/gpu_compile.py)."""
     if gemms not in GEMMS:
         raise ConfigError(f"gemms={gemms!r}; expected one of {', '.join(GEMMS)}.")
     if graphs not in GRAPHS:
         raise ConfigError(f"graphs={graphs!r}; expected one of {', '.join(GRAPHS)}.")
+    if dots not in DOTS:
+        raise ConfigError(f"dots={dots!r}; expected one of {', '.join(DOTS)}.")
     options = {"xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True} if gemms == "cublaslt" else {}
     if graphs == "concurrent":
         options["xla_gpu_command_buffer_scheduling_mode"] = "CONCURRENT"
-    return options or None
+    if dots == "separate":
+        options["xla_gpu_dot_merger_threshold_mb"] = 0
+    return options
 
 
 def check_attention(attention: str) -> None:
@@ -211,7 +220,8 @@ class Policy:
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
     `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
-    `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`)."""
+    `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
+    default `dots="separate"` it keeps: no copy of the weights each step)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),

@@ -247,13 +247,16 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     saved = reduce["operations_by_part"]["dit"] - reduce_lt["operations_by_part"]["dit"]
     assert saved >= blocks * sample_steps, saved
     assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
-    assert pallas_lt["operations"] < 0.7 * xla["operations"]  # 2,439 against 3,869 (2,220 with cuDNN's attention)
-    assert reduce_lt["operations"] < 0.7 * xla["operations"]  # 2,398 against 3,869
+    assert pallas_lt["operations"] < 0.7 * xla["operations"]
+    assert reduce_lt["operations"] < 0.7 * xla["operations"]  # reduce_lt: 2,469 (2,200 with cuDNN's attention)
     # DINOv2's 261 tokens run padded to 264 (vision.padded_token_count), so no block pads its four matmul inputs
     # for cuBLAS: 245 kernels in 24 blocks, where padding each input took 337. And the "reduce" DiT's action
-    # embedder is a fused sum, not a cuBLAS call with its operands padded: 1,378 kernels, not 1,408.
+    # embedder is a fused sum, not a cuBLAS call with its operands padded: 1,400 kernels, 3 a step fewer (with
+    # XLA's dot merger, which joins the blocks' cross-attention key-value matmuls, 1,378 against 1,408).
     assert reduce_lt["operations_by_part"]["dino"] < 11 * 24
-    assert reduce_lt["operations_by_part"]["dit"] < (11 * blocks + 7) * sample_steps
+    assert reduce_lt["operations_by_part"]["dit"] <= (11 * blocks + 8) * sample_steps
+    for row in result["rows"]:  # policy.gpu_compiler_options' dots="separate": no weights copied each step
+        assert row["dots"] == "separate" and row["argument_concatenations"]["count"] == 0
 
 
 def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_apart():
@@ -280,7 +283,7 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
         return compiled(options).memory_analysis().temp_size_in_bytes
 
     serial, concurrent = (scratch(policy.gpu_compiler_options(graphs=g)) for g in ("serial", "concurrent"))
-    assert policy.gpu_compiler_options(graphs="serial") is None  # XLA's default, nothing passed
+    assert policy.gpu_compiler_options(graphs="serial") == {"xla_gpu_dot_merger_threshold_mb": 0}  # no other
     assert concurrent == 2 * serial > 0
     # The plan's peak is the inputs, the scalar output and the scratch, in both modes: serially it is XLA's own
     # figure; concurrently XLA's leaves the scratch out.
@@ -291,6 +294,37 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
     assert compiled(None).memory_analysis().peak_memory_in_bytes == inputs + 2 + serial
     with pytest.raises(Exception, match="'SOMETIMES' is not a valid enum value"):
         scratch({"xla_gpu_command_buffer_scheduling_mode": "SOMETIMES"})
+
+
+def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
+    """XLA's dot merger (`dots="merged"`) joins two matmuls of one input by concatenating their weight matrices,
+    the program's arguments, in a kernel every call; `dots="separate"` (policy.gpu_compiler_options' default)
+    keeps the two matmuls. Compiled for an H100 on this CPU; `argument_concatenations` finds that copy."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import gpu_compile
+    import jax
+    import jax.numpy as jnp
+
+    from cronus_jax import policy
+
+    sharding = jax.sharding.SingleDeviceSharding(gpu_compile.compile_only_gpu())
+    x = jax.ShapeDtypeStruct((288, 896), jnp.bfloat16, sharding=sharding)
+    w = jax.ShapeDtypeStruct((896, 4864), jnp.bfloat16, sharding=sharding)
+
+    def gated_mlp(h, gate, up):  # the LLM's MLP input side
+        return jax.nn.silu(h @ gate) * (h @ up)
+
+    def compiled(dots: str):
+        options = policy.gpu_compiler_options("cublaslt", dots=dots)
+        return jax.jit(gated_mlp, compiler_options=options).trace(x, w, w).lower().compile().as_text()
+
+    merged, separate = compiled("merged"), compiled("separate")
+    assert gpu_compile.argument_concatenations(merged) == {"count": 1, "gib": 896 * 9728 * 2 / 2**30}
+    assert gpu_compile.argument_concatenations(separate) == {"count": 0, "gib": 0.0}
+    matmuls = [gpu_compile.count(t)["operations_by_kind"]["custom-call:__cublas$lt$matmul"] for t in (merged, separate)]
+    assert matmuls == [1, 2]
+    with pytest.raises(ValueError, match="dots=.joined.; expected one of separate, merged"):
+        policy.gpu_compiler_options(dots="joined")
 
 
 def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_copies():
