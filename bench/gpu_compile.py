@@ -250,7 +250,8 @@ def main() -> None:
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
               f"{r['graphs']:>10} {r['dots']:>8} {r['peak_memory_gib']:8.2f} "
-              f"{r['argument_concatenations']['gib']:10.2f} {r['operations']:10d} " + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
+              f"{r['argument_concatenations']['gib']:10.2f} {r['operations']:10d} "
+              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)
 
 

@@ -371,13 +371,21 @@ def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
     calls = []
     xla_attention = jax.nn.dot_product_attention
 
-    def recording(q, k, v, *, mask, is_causal, implementation):
-        calls.append((mask.shape, implementation))
-        return xla_attention(q, k, v, mask=mask, is_causal=is_causal, implementation="xla")
+    def recording(q, k, v, *, mask, is_causal, key_value_seq_lengths, implementation):
+        lengths = None if key_value_seq_lengths is None else key_value_seq_lengths.tolist()
+        calls.append((None if mask is None else mask.shape, lengths, implementation))
+        return xla_attention(q, k, v, mask=mask, is_causal=is_causal, key_value_seq_lengths=key_value_seq_lengths,
+                             implementation="xla")
 
     monkeypatch.setattr(jax.nn, "dot_product_attention", recording)
     through_cudnn_path = layers.attention(q, k, v, mask=key_padding, implementation="cudnn")
-    assert calls == [((2, 1, 5, 7), "cudnn")]
+    assert calls == [((2, 1, 5, 7), None, "cudnn")]
+    # Padded keys (a ViT's `padded_token_count`) reach cuDNN as sequence lengths, its padding mask, not as a bias.
+    padded = layers.attention(q, k, v, implementation="cudnn", key_length=3)
+    assert calls[-1] == (None, [3, 3], "cudnn")
+    first_three = jnp.arange(7)[None, None, None, :] < 3
+    np.testing.assert_allclose(np.asarray(padded), np.asarray(xla_attention(q, k, v, mask=first_three)),
+                               rtol=1e-6, atol=1e-6)
     expected = xla_attention(q, k, v, mask=key_padding, implementation="xla")
     np.testing.assert_allclose(np.asarray(through_cudnn_path), np.asarray(expected), rtol=1e-6, atol=1e-6)
     # The second row's last four keys really are masked: changing them leaves its output unchanged.
