@@ -164,7 +164,6 @@ def planned_memory(compiled) -> dict:
 
 DTYPE_BYTES = {"bf16": 2, "f16": 2, "f32": 4, "s32": 4, "u32": 4, "s8": 1, "u8": 1, "pred": 1, "f64": 8, "s64": 8}
 ENTRY_FUSION = re.compile(r"^\s*%[\w.\-]+ = (\w+)\[([\d,]*)\]\S* fusion\(([^)]*)\), kind=kLoop, calls=%([\w.\-]+)")
-ROOT_CONCATENATE = re.compile(r"^\s*ROOT %[\w.\-]+ = \S+ concatenate\(")
 
 
 def argument_concatenations(hlo_text: str) -> dict:
@@ -172,12 +171,8 @@ def argument_concatenations(hlo_text: str) -> dict:
     "merged"`): each call copies those weights. -> {"count": kernels, "gib": what they write, GiB}."""
     entry, computations = parse_computations(hlo_text)
     parameters = {name for name, opcode, _ in computations[entry] if opcode == "parameter"}
-    concatenating, current = set(), None
-    for line in hlo_text.splitlines():
-        header = re.match(r"^%([\w.\-]+) ", line)
-        current = header.group(1) if header else current
-        if ROOT_CONCATENATE.match(line):
-            concatenating.add(current)
+    concatenating = {name for name, instructions in computations.items()
+                     if {opcode for _, opcode, _ in instructions} == {"parameter", "concatenate"}}
     entry_text = hlo_text.split("\nENTRY ", 1)[1].split("\n}", 1)[0]
     count, written = 0, 0
     for line in entry_text.splitlines():

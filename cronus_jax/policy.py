@@ -45,8 +45,8 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     reuses fewer temporaries, so the step's scratch memory grows.
     `dots`: "separate" keeps matmuls that share an input apart; "merged" is XLA's default, whose dot merger joins
     them (the LLM's q, k and v projections; qwen05b's gate and up) by concatenating their weights. The weights
-    are the step's arguments, so that concatenation copies them on every call: 3.2 GB a llama7b step, read and
-    written again, beside the 14 GB it reads once (bench/gpu_compile.py)."""
+    are the step's arguments, so that concatenation copies them on every call: 3.0 GiB a llama7b step, read and
+    written again, beside the 14 GiB it reads once (bench/gpu_compile.py)."""
     if gemms not in GEMMS:
         raise ConfigError(f"gemms={gemms!r}; expected one of {', '.join(GEMMS)}.")
     if graphs not in GRAPHS:
