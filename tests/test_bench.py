@@ -327,6 +327,48 @@ def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
         policy.gpu_compiler_options(dots="joined")
 
 
+def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copies():
+    """`Policy`'s LLM layout (`llm.fuse_projections`: q/k/v and gate/up joined once at load) compiles a qwen05b
+    decoder layer for an H100 to four cuBLASLt matmuls where HF's separate projections take seven, with no
+    weights copied in either (the dot merger, which would join them by copying, is off)."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import gpu_compile
+    import jax
+    import jax.numpy as jnp
+
+    from cronus_jax import policy
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.llm import DecoderLayer, fuse_projections
+    from cronus_jax.model.presets import model_preset
+
+    config = CronusConfig.from_dict(model_preset("qwen05b")).llm
+    sharding = jax.sharding.SingleDeviceSharding(gpu_compile.compile_only_gpu())
+    tokens = 288
+    x = jax.ShapeDtypeStruct((1, tokens, config.width), jnp.bfloat16, sharding=sharding)
+    tables = jax.ShapeDtypeStruct((1, tokens, config.head_dim), jnp.float32, sharding=sharding)
+    mask = jax.ShapeDtypeStruct((1, tokens), bool, sharding=sharding)
+    separate_layer = DecoderLayer(config, jnp.bfloat16, "cudnn")
+    separate = jax.eval_shape(lambda: separate_layer.init(jax.random.key(0), jnp.zeros(x.shape, x.dtype),
+                                                          jnp.zeros(tables.shape), jnp.zeros(tables.shape),
+                                                          jnp.ones(mask.shape, bool)))
+    fused = jax.eval_shape(lambda p: {"params": fuse_projections({"layers_0": p["params"]})["layers_0"]}, separate)
+
+    def compiled(layer, params):
+        params = jax.tree_util.tree_map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16, sharding=sharding),
+                                        params)
+        step = jax.jit(layer.apply, compiler_options=policy.gpu_compiler_options("cublaslt"))
+        return gpu_compile.count(text := step.trace(params, x, tables, tables, mask).lower().compile().as_text()), text
+
+    (fused_count, fused_text), (separate_count, separate_text) = (
+        compiled(DecoderLayer(config, jnp.bfloat16, "cudnn", fused_projections=True), fused),
+        compiled(separate_layer, separate))
+    matmuls = [c["operations_by_kind"]["custom-call:__cublas$lt$matmul"] for c in (fused_count, separate_count)]
+    assert matmuls == [4, 7]
+    assert fused_count["operations"] < separate_count["operations"]
+    for text in (fused_text, separate_text):
+        assert gpu_compile.argument_concatenations(text)["count"] == 0
+
+
 def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_copies():
     """`bench/gpu_compile.py --train` compiles the post-training step for an H100 on this CPU: scanned, the layer
     stacks save each layer's activations into stacked residuals (dynamic-update-slice kernels) that the unrolled

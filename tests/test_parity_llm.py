@@ -17,7 +17,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import LLMConfig  # noqa: E402
-from cronus_jax.model.llm import CausalLM  # noqa: E402
+from cronus_jax.model.llm import CausalLM, fuse_projections  # noqa: E402
 from cronus_jax.weights.hf_llm import llm_config_from_hf, llm_params_from_hf, llm_params_to_hf  # noqa: E402
 
 ATOL = RTOL = 1e-4
@@ -145,6 +145,25 @@ def test_round_trip_is_exact(case):
     for key, value in case.state.items():
         assert back[key].shape == value.shape and back[key].dtype == value.dtype, key
         np.testing.assert_array_equal(back[key], value, err_msg=key)
+
+
+def test_fused_projections_match_hf(case):
+    """Policy's inference layout: q/k/v and gate/up joined once at load, one matmul each, still HF's model."""
+    fused_model = CausalLM(case.config, fused_projections=True)
+    fused = fuse_projections(case.params)
+    expected = jax.eval_shape(
+        lambda: fused_model.init(jax.random.key(0), jnp.zeros((1, 3), jnp.int32), jnp.ones((1, 3), bool),
+                                 method=_forward))["params"]
+    assert jax.tree_util.tree_map(lambda x: tuple(x.shape), fused) == jax.tree_util.tree_map(
+        lambda x: tuple(x.shape), expected)
+    assert ("bias" in fused["layers_0"]["qkv_proj"]) == case.config.qkv_bias
+    hidden, logits = jax.jit(lambda params, ids, mask: fused_model.apply(params, ids, mask, method=_forward))(
+        {"params": fused}, jnp.asarray(case.ids), jnp.asarray(case.mask))
+    n = PADDED_LENGTH
+    _report(f"{case.config.family} fused hidden, full row", np.asarray(hidden)[0], case.hf_hidden[0])
+    _report(f"{case.config.family} fused logits, padded row", np.asarray(logits)[1, :n], case.hf_logits[1, :n])
+    with pytest.raises(ValueError, match="layers_0 lack q_proj, k_proj, v_proj, gate_proj, up_proj"):
+        fuse_projections(fused)
 
 
 def test_tied_checkpoint_into_untied_config():

@@ -51,13 +51,15 @@ class Backbone(nn.Module):
     remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    fused_projections: bool = False
 
     def setup(self):
         c = self.config
         self.vision = FusedFeaturizer(c.dino, c.siglip, self.dtype, self.remat, self.attention_impl, self.scan_layers,
                                       name="vision")
         self.projector = Projector(c.projector, c.llm.width, self.dtype, name="projector")
-        self.llm = CausalLM(c.llm, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="llm")
+        self.llm = CausalLM(c.llm, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.fused_projections,
+                            name="llm")
 
     def hidden_states(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array
                       ) -> tuple[jax.Array, jax.Array]:

@@ -19,6 +19,7 @@ from cronus_jax.model.backbone import Backbone
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig
 from cronus_jax.model.dit import DiT
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
+from cronus_jax.model.llm import fuse_projections
 from cronus_jax.model.modulator import Modulator
 
 Params = Any
@@ -36,7 +37,9 @@ class CronusVLA(nn.Module):
     ("reduce"), or as one Pallas kernel each ("pallas", `dit_kernels.py`; inference only): fewer kernels for
     the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py.
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
-    `layers.REMAT_POLICIES` names; the gradients are the same either way."""
+    `layers.REMAT_POLICIES` names; the gradients are the same either way.
+    `fused_projections`: the LLM's q/k/v and gate/up matmuls one each, on parameters that
+    `fuse_llm_projections` made from the stored layout (inference: `Policy`)."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
@@ -44,6 +47,7 @@ class CronusVLA(nn.Module):
     attention_impl: str = "xla"
     scan_layers: bool = False
     dit_kernels: str = "xla"
+    fused_projections: bool = False
 
     def setup(self):
         c = self.config
@@ -52,7 +56,8 @@ class CronusVLA(nn.Module):
         if self.dit_kernels not in DIT_KERNELS:
             raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
         check_remat(self.remat)
-        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="backbone")
+        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers,
+                                 self.fused_projections, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
         self.dit = DiT(c.decoder, self.dtype, self.remat, "xla", self.scan_layers, self.dit_kernels,
                        name="dit")
@@ -126,6 +131,16 @@ def run_once(fn: Any, *args: Any, **jit_kwargs: Any) -> Any:
 def abstract_params(model: CronusVLA) -> Params:
     """The parameter tree as ShapeDtypeStructs, with nothing allocated."""
     return jax.eval_shape(lambda r: init_params(model, r), jax.random.key(0))
+
+
+def fuse_llm_projections(params: Params) -> Params:
+    """Variables of a `CronusVLA` in the stored (HF) layout -> those of `CronusVLA(..., fused_projections=True)`,
+    the same model; see `llm.fuse_projections`."""
+    inner = dict(params["params"])
+    backbone = dict(inner["backbone"])
+    backbone["llm"] = fuse_projections(backbone["llm"])
+    inner["backbone"] = backbone
+    return {**params, "params": inner}
 
 
 # ----------------------------------------------------------------------------------------------------

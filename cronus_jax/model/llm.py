@@ -44,9 +44,14 @@ def apply_rotary(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 
 
 class DecoderLayer(nn.Module):
+    """`fused_projections`: q, k and v as one matmul (`qkv_proj`) and gate and up as another (`gate_up_proj`),
+    the layout `fuse_projections` makes from HF's. One GPU kernel where there were three and two; the stored,
+    trained and imported layout stays HF's, so only inference uses it (`Policy`)."""
+
     config: LLMConfig
     dtype: Dtype = jnp.float32
     attention_impl: str = "xla"
+    fused_projections: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, key_mask: jax.Array) -> jax.Array:
@@ -56,34 +61,44 @@ class DecoderLayer(nn.Module):
         def proj(features: int, name: str, bias: bool) -> nn.Dense:
             return nn.Dense(features, use_bias=bias, dtype=self.dtype, kernel_init=dense_init, name=name)
 
+        q_width, kv_width = c.heads * c.head_dim, c.kv_heads * c.head_dim
         h = RMSNorm(c.norm_eps, self.dtype, name="input_layernorm")(x)
-        q = proj(c.heads * c.head_dim, "q_proj", c.qkv_bias)(h).reshape(b, t, c.heads, c.head_dim)
-        k = proj(c.kv_heads * c.head_dim, "k_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
-        v = proj(c.kv_heads * c.head_dim, "v_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
+        if self.fused_projections:
+            q, k, v = jnp.split(proj(q_width + 2 * kv_width, "qkv_proj", c.qkv_bias)(h), [q_width, q_width + kv_width],
+                                axis=-1)
+        else:
+            q, k, v = (proj(q_width, "q_proj", c.qkv_bias)(h), proj(kv_width, "k_proj", c.qkv_bias)(h),
+                       proj(kv_width, "v_proj", c.qkv_bias)(h))
+        q = q.reshape(b, t, c.heads, c.head_dim)
+        k, v = k.reshape(b, t, c.kv_heads, c.head_dim), v.reshape(b, t, c.kv_heads, c.head_dim)
         q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
         attn = attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=True, implementation=self.attention_impl)
         x = x + proj(c.width, "o_proj", False)(attn.reshape(b, t, c.heads * c.head_dim))
 
         h = RMSNorm(c.norm_eps, self.dtype, name="post_attention_layernorm")(x)
-        gate = proj(c.mlp_dim, "gate_proj", False)(h)
-        up = proj(c.mlp_dim, "up_proj", False)(h)
+        if self.fused_projections:
+            gate, up = jnp.split(proj(2 * c.mlp_dim, "gate_up_proj", False)(h), 2, axis=-1)
+        else:
+            gate, up = proj(c.mlp_dim, "gate_proj", False)(h), proj(c.mlp_dim, "up_proj", False)(h)
         return x + proj(c.width, "down_proj", False)(nn.silu(gate) * up)
 
 
 class CausalLM(nn.Module):
-    """`scan_layers`: apply the layers as a `lax.scan` (see `layers.run_layers`); same parameters, same result."""
+    """`scan_layers`: apply the layers as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
+    `fused_projections`: see `DecoderLayer`."""
 
     config: LLMConfig
     dtype: Dtype = jnp.float32
     remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    fused_projections: bool = False
 
     def setup(self):
         c = self.config
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
         layer = rematerialized(DecoderLayer, self.remat)
-        self.layers = [layer(c, self.dtype, self.attention_impl, name=f"layers_{i}") for i in range(c.depth)]
+        self.layers = [layer(c, self.dtype, self.attention_impl, self.fused_projections, name=f"layers_{i}") for i in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
         if not c.tie_embeddings:
             self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, kernel_init=dense_init,
@@ -108,3 +123,23 @@ class CausalLM(nn.Module):
         if self.config.tie_embeddings:
             return self.embed_tokens.attend(hidden.astype(jnp.float32))
         return self.lm_head(hidden).astype(jnp.float32)
+
+
+def fuse_projections(llm_params: dict) -> dict:
+    """A `CausalLM`'s parameters in HF's layout -> the `fused_projections` layout: each layer's q, k and v kernels
+    (and biases) concatenated along their output axis into `qkv_proj`, gate and up into `gate_up_proj`. Done once,
+    outside the step: a concatenation inside it would copy the weights on every call."""
+    fused = dict(llm_params)
+    for name, layer in llm_params.items():
+        if not name.startswith("layers_"):
+            continue
+        missing = [p for p in ("q_proj", "k_proj", "v_proj", "gate_proj", "up_proj") if p not in layer]
+        if missing:
+            raise ValueError(f"LLM parameters {name} lack {', '.join(missing)}; expected HF's separate projections.")
+        layer = dict(layer)
+        qkv = [layer.pop(p) for p in ("q_proj", "k_proj", "v_proj")]
+        layer["qkv_proj"] = {key: jnp.concatenate([proj[key] for proj in qkv], axis=-1) for key in qkv[0]}
+        gate_up = [layer.pop(p) for p in ("gate_proj", "up_proj")]
+        layer["gate_up_proj"] = {"kernel": jnp.concatenate([proj["kernel"] for proj in gate_up], axis=-1)}
+        fused[name] = layer
+    return fused
