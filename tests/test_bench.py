@@ -329,8 +329,9 @@ def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
 
 def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copies():
     """`Policy`'s LLM layout (`llm.fuse_projections`: q/k/v and gate/up joined once at load) compiles a qwen05b
-    decoder layer for an H100 to four cuBLASLt matmuls where HF's separate projections take seven, with no
-    weights copied in either (the dot merger, which would join them by copying, is off)."""
+    decoder layer for an H100 to four cuBLASLt matmuls where HF's separate projections take seven, and q and k
+    rotate in one kernel; no weights are copied in either (the dot merger, which would join them by copying,
+    is off)."""
     sys.path.insert(0, str(ROOT / "bench"))
     import gpu_compile
     import jax
@@ -364,7 +365,8 @@ def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copie
         compiled(separate_layer, separate))
     matmuls = [c["operations_by_kind"]["custom-call:__cublas$lt$matmul"] for c in (fused_count, separate_count)]
     assert matmuls == [4, 7]
-    assert fused_count["operations"] < separate_count["operations"]
+    # Two matmuls fewer, and q and k rotated in one kernel (with v's slice) rather than two: 12 against 15.
+    assert separate_count["operations"] - fused_count["operations"] >= 3
     for text in (fused_text, separate_text):
         assert gpu_compile.argument_concatenations(text)["count"] == 0
 

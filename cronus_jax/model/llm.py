@@ -2,7 +2,8 @@
 
 RMSNorm, rotary embeddings (HF's half-split convention, so HF weights import unchanged), grouped-query
 attention with optional qkv bias, SwiGLU MLP, optional tied input/output embeddings, padding masks.
-Parameter names follow HF (`embed_tokens`, `layers_i/self_attn/q_proj`, `mlp/gate_proj`, `lm_head`).
+Parameter names follow HF (`embed_tokens`, `layers_i/q_proj`, `layers_i/gate_proj`, `lm_head`); inference fuses
+q/k/v and gate/up once at load (`fuse_projections`).
 """
 
 from __future__ import annotations
@@ -64,14 +65,15 @@ class DecoderLayer(nn.Module):
         q_width, kv_width = c.heads * c.head_dim, c.kv_heads * c.head_dim
         h = RMSNorm(c.norm_eps, self.dtype, name="input_layernorm")(x)
         if self.fused_projections:
-            q, k, v = jnp.split(proj(q_width + 2 * kv_width, "qkv_proj", c.qkv_bias)(h), [q_width, q_width + kv_width],
-                                axis=-1)
+            qk, v = jnp.split(proj(q_width + 2 * kv_width, "qkv_proj", c.qkv_bias)(h), [q_width + kv_width], axis=-1)
+            # q and k rotated as one array: on the GPU one kernel (with v's slice), where two rotations took two.
+            qk = apply_rotary(qk.reshape(b, t, c.heads + c.kv_heads, c.head_dim), cos, sin)
+            q, k = qk[:, :, :c.heads], qk[:, :, c.heads:]
         else:
-            q, k, v = (proj(q_width, "q_proj", c.qkv_bias)(h), proj(kv_width, "k_proj", c.qkv_bias)(h),
-                       proj(kv_width, "v_proj", c.qkv_bias)(h))
-        q = q.reshape(b, t, c.heads, c.head_dim)
-        k, v = k.reshape(b, t, c.kv_heads, c.head_dim), v.reshape(b, t, c.kv_heads, c.head_dim)
-        q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+            q = proj(q_width, "q_proj", c.qkv_bias)(h).reshape(b, t, c.heads, c.head_dim)
+            k = proj(kv_width, "k_proj", c.qkv_bias)(h).reshape(b, t, c.kv_heads, c.head_dim)
+            q, k, v = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin), proj(kv_width, "v_proj", c.qkv_bias)(h)
+        v = v.reshape(b, t, c.kv_heads, c.head_dim)
         attn = attention(q, k, v, mask=key_mask[:, None, None, :], is_causal=True, implementation=self.attention_impl)
         x = x + proj(c.width, "o_proj", False)(attn.reshape(b, t, c.heads * c.head_dim))
 
