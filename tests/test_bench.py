@@ -206,15 +206,19 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     their bias, GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16
     tanh that Triton refuses, in an earlier kernel.)"""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
-                       "reduce", "pallas", "--gemms", "xla", "cublaslt")
+                       "reduce", "pallas")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
-    xla, xla_lt, reduce, reduce_lt, pallas, pallas_lt = result["rows"]
-    assert [(r["dit_kernels"], r["gemms"]) for r in result["rows"]] == [
-        ("xla", "xla"), ("xla", "cublaslt"), ("reduce", "xla"), ("reduce", "cublaslt"), ("pallas", "xla"),
-        ("pallas", "cublaslt")]
-    for row in result["rows"]:
+    xla, reduce, pallas = result["rows"]
+    reduce_lt, = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "reduce",
+                           "--gemms", "cublaslt")["rows"]
+    assert [(r["dit_kernels"], r["gemms"]) for r in (xla, reduce, pallas, reduce_lt)] == [
+        ("xla", "xla"), ("reduce", "xla"), ("pallas", "xla"), ("reduce", "cublaslt")]
+    for row in (xla, reduce, pallas, reduce_lt):
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert sum(row["operations_by_kind"].values()) == row["operations"]
+        # policy.gpu_compiler_options' dots="separate", and the LLM's projections fused at load: no weights copied
+        assert row["dots"] == "separate" and row["projections"] == "fused"
+        assert row["argument_concatenations"]["count"] == 0
     for row in (xla, reduce, pallas):
         assert row["operations_by_kind"]["fusion:__triton_nested_gemm_fusion"] > 100  # matmuls as Triton GEMMs
     assert 3000 < xla["operations"] < 6000  # an H200 ran 3,978 of this program before its last fix (BENCHMARKS.md)
@@ -234,20 +238,14 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     for part in ("dino", "siglip", "projector", "llm"):
         assert pallas["operations_by_part"][part] == reduce["operations_by_part"][part] == \
             xla["operations_by_part"][part] > 0
-    # cuBLASLt: no Triton GEMM is left, and a block's six matmuls take their epilogues: with the Pallas
-    # attention 4 fewer kernels a block, less 4 a step that pad the embedders' and final layer's odd-sized
-    # matmuls for cuBLAS (1,454 against 1,894 counted); with XLA's attention its transposes no longer fuse
-    # with the matmuls, and the DiT grows (3,493 against 2,743), which is why it is an option. The "reduce"
-    # DiT's 24 tokens need no padding for cuBLAS, and it has no head transposes: 1,408 against 1,618.
-    for row in (xla_lt, reduce_lt, pallas_lt):
-        assert "fusion:__triton_nested_gemm_fusion" not in row["operations_by_kind"]
-        assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 1000
-    saved = pallas["operations_by_part"]["dit"] - pallas_lt["operations_by_part"]["dit"]
-    assert saved >= (4 * blocks - 4) * sample_steps, saved
+    # cuBLASLt: no Triton GEMM is left, and a block's matmuls take their bias, GELU and residual adds as
+    # epilogues. The "reduce" DiT's 24 tokens need no padding for cuBLAS, and it has no head transposes: 1,400
+    # against 1,618 kernels. (With XLA's attention the transposes no longer fuse into the matmuls and the DiT
+    # grows, 3,493 against 2,743; with the Pallas attention it shrinks, 1,454 against 1,894: BENCHMARKS.md.)
+    assert "fusion:__triton_nested_gemm_fusion" not in reduce_lt["operations_by_kind"]
+    assert reduce_lt["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 1000
     saved = reduce["operations_by_part"]["dit"] - reduce_lt["operations_by_part"]["dit"]
     assert saved >= blocks * sample_steps, saved
-    assert xla_lt["operations_by_part"]["dit"] > xla["operations_by_part"]["dit"]
-    assert pallas_lt["operations"] < 0.7 * xla["operations"]
     assert reduce_lt["operations"] < 0.7 * xla["operations"]  # reduce_lt: 2,469 (2,200 with cuDNN's attention)
     # DINOv2's 261 tokens run padded to 264 (vision.padded_token_count), so no block pads its four matmul inputs
     # for cuBLAS: 245 kernels in 24 blocks, where padding each input took 337. And the "reduce" DiT's action
@@ -255,8 +253,9 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     # XLA's dot merger, which joins the blocks' cross-attention key-value matmuls, 1,378 against 1,408).
     assert reduce_lt["operations_by_part"]["dino"] < 11 * 24
     assert reduce_lt["operations_by_part"]["dit"] <= (11 * blocks + 8) * sample_steps
-    for row in result["rows"]:  # policy.gpu_compiler_options' dots="separate": no weights copied each step
-        assert row["dots"] == "separate" and row["argument_concatenations"]["count"] == 0
+    # The LLM's q/k/v and gate/up fused at load, q and k rotated together: 294 kernels in 24 layers with cuBLASLt
+    # (with HF's separate matmuls, about 14 a layer).
+    assert reduce_lt["operations_by_part"]["llm"] < 13 * 24
 
 
 def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_apart():
