@@ -53,7 +53,7 @@ from cronus_jax.train.loop import setup  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations, parse_computations  # noqa: E402
-from inference import PROJECTIONS, PROMPT_TOKENS, control_step  # noqa: E402
+from inference import LAYOUTS, PROMPT_TOKENS, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
 from train_step import bench_config, compiled_memory_gib, synthetic_batch  # noqa: E402
 
@@ -204,8 +204,8 @@ def main() -> None:
                         help="how CUDA-graph kernels are ordered (policy.gpu_compiler_options)")
     parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
                         help="whether XLA merges matmuls that share an input (policy.gpu_compiler_options)")
-    parser.add_argument("--projections", nargs="+", default=["fused"], choices=PROJECTIONS,
-                        help="fused: the LLM's q/k/v and gate/up matmuls one each, as Policy runs it")
+    parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
+                        help="the parameters as Policy runs them (cronus.inference_params) or as stored")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
     parser.add_argument("--train", action="store_true",
                         help="a training step instead (--stage), at per-device batches --batches, layers as --layers")
@@ -224,30 +224,30 @@ def main() -> None:
     rows = []
     for variant in args.variants:
         config = CronusConfig.from_dict(model_preset(variant))
-        for kernels, attention, projections in itertools.product(args.dit_kernels, args.attention, args.projections):
+        for kernels, attention, layout in itertools.product(args.dit_kernels, args.attention, args.layout):
             model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=kernels,
-                                     fused_projections=projections == "fused")
+                                     inference_layout=layout == "inference")
             for gemms, graphs, dots, batch in itertools.product(args.gemms, args.graphs, args.dots, args.batches):
                 start = time.perf_counter()
                 compiled = compile_step(model, batch, device, args.unroll_ddim, gemms, graphs, dots)
                 hlo_text = compiled.as_text()
                 rows.append({"variant": variant, "batch": batch, "dit_kernels": kernels, "attention": attention,
-                             "gemms": gemms, "graphs": graphs, "dots": dots, "projections": projections,
+                             "gemms": gemms, "graphs": graphs, "dots": dots, "layout": layout,
                              "unroll_ddim": args.unroll_ddim,
                              "compile_s": time.perf_counter() - start, **planned_memory(compiled),
                              **count(hlo_text)})
                 if args.save_hlo:
                     Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-                    name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}_{dots}_{projections}.hlo"
+                    name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}_{dots}_{layout}.hlo"
                     (Path(args.save_hlo) / name).write_text(hlo_text)
                 print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per step")
     print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'graphs':>10} {'dots':>8} "
-          f"{'proj':>8} {'peak GiB':>8} {'copied GiB':>10} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
+          f"{'layout':>9} {'peak GiB':>8} {'copied GiB':>10} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
-              f"{r['graphs']:>10} {r['dots']:>8} {r['projections']:>8} {r['peak_memory_gib']:8.2f} "
+              f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} {r['peak_memory_gib']:8.2f} "
               f"{r['argument_concatenations']['gib']:10.2f} {r['operations']:10d} "
               + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)

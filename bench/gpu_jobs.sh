@@ -96,14 +96,15 @@ job inf_llama_lt 300 "" "bench/inference.py --variants llama7b --batches 1 --dit
 # apart. Both ways, the fewest-kernel step, one process per variant's weights.
 job inf_dots_ab 420 "" "bench/inference.py --variants llama7b qwen05b --batches 1 --dit-kernels reduce \
 --attention cudnn --gemms cublaslt --dots separate merged --out {out}"
-# The LLM's q/k/v and gate/up joined once at load (`--projections fused`, Policy's layout since 2026-12-21) against
-# HF's separate matmuls, each with XLA's dot merger off and on (on, it joins them again by copying the weights every
-# step): four programs of qwen05b's fewest-kernel step, one process, one set of weights ...
+# The parameters in Policy's inference layout (`--layout inference`, since 2026-12-21: the LLM's q/k/v and gate/up
+# joined once at load, DINOv2's layer scales folded in) against the stored layout, each with XLA's dot merger off and
+# on (on, it joins the stored q/k/v again by copying the weights every step): four programs of qwen05b's
+# fewest-kernel step, one process, one set of weights ...
 job inf_qwen_levers 230 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
---gemms cublaslt --projections fused separate --dots separate merged --out {out}"
+--gemms cublaslt --layout inference stored --dots separate merged --out {out}"
 # ... and llama7b's, whose merged q/k/v copies were 3.0 GiB a step.
 job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
---gemms cublaslt --projections fused separate --dots separate merged --out {out}"
+--gemms cublaslt --layout inference stored --dots separate merged --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

@@ -45,8 +45,9 @@ from hlo_launches import executed_operations  # noqa: E402
 from profile_trace import PROFILE_HELP, operations_by_part, profile_fields, steps_argument  # noqa: E402
 from spread import spread  # noqa: E402
 
-# The LLM's projections as Policy runs them (q/k/v one matmul, gate/up another, joined once at load) or as stored.
-PROJECTIONS = ("fused", "separate")
+# The parameters as Policy runs them (`cronus.inference_params`: the LLM's q/k/v and gate/up joined, DINOv2's layer
+# scales folded in, once at load) or as stored and trained.
+LAYOUTS = ("inference", "stored")
 PROMPT_TOKENS = 32  # "In: What action should the robot take to ...?\nOut: " + cognition suffix, padded
 
 
@@ -204,28 +205,27 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str, str, str]] = (
-                      ("xla", "xla", "xla", "serial", "separate", "fused"),),
+                      ("xla", "xla", "xla", "serial", "separate", "inference"),),
                   profile_steps: int = 0) -> list[dict]:
-    """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, projections) of `kernel_choices`,
-    all on the same random weights drawn once (the choices share one parameter tree; "fused" projections get it
-    through `cronus.fuse_llm_projections`, as `Policy` does), so a lever and its baseline are compared in one
-    process on one card."""
+    """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, layout) of `kernel_choices`, all on
+    the same random weights drawn once (the choices share one parameter tree; the "inference" layout gets it
+    through `cronus.inference_params`, as `Policy` does), so a lever and its baseline are compared in one process
+    on one card."""
     config = CronusConfig.from_dict(model_preset(variant))
-    models = {(attention, dit_kernels, projections): cronus.CronusVLA(
+    models = {(attention, dit_kernels, layout): cronus.CronusVLA(
         config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels,
-        fused_projections=projections == "fused") for attention, dit_kernels, *_, projections in kernel_choices}
+        inference_layout=layout == "inference") for attention, dit_kernels, *_, layout in kernel_choices}
     start = time.perf_counter()
-    separate_params = jax.block_until_ready(random_params(cronus.CronusVLA(config, dtype=jnp.bfloat16), jnp.bfloat16))
+    stored_params = jax.block_until_ready(random_params(cronus.CronusVLA(config, dtype=jnp.bfloat16), jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
-    weight_bytes = used_weight_bytes(separate_params, config, 2)
-    streamed_bytes = used_weight_bytes(separate_params, config, 2, dit_reads=config.diffusion.sample_steps)
-    layouts = {"separate": separate_params}
-    if any(choice[-1] == "fused" for choice in kernel_choices):
-        layouts["fused"] = jax.block_until_ready(jax.jit(cronus.fuse_llm_projections)(separate_params))
+    weight_bytes = used_weight_bytes(stored_params, config, 2)
+    streamed_bytes = used_weight_bytes(stored_params, config, 2, dit_reads=config.diffusion.sample_steps)
+    layouts = {"stored": stored_params}
+    if any(choice[-1] == "inference" for choice in kernel_choices):
+        layouts["inference"] = jax.block_until_ready(jax.jit(cronus.inference_params)(stored_params))
     rows = []
-    for batch, (attention, dit_kernels, gemms, graphs, dots, projections) in itertools.product(batches,
-                                                                                               kernel_choices):
-        model, params = models[attention, dit_kernels, projections], layouts[projections]
+    for batch, (attention, dit_kernels, gemms, graphs, dots, layout) in itertools.product(batches, kernel_choices):
+        model, params = models[attention, dit_kernels, layout], layouts[layout]
         s = config.image_size
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
         ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, min(1000, config.llm.vocab_size))
@@ -252,10 +252,10 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
                      "dit_kernels": dit_kernels, "gemms": gemms, "graphs": graphs, "dots": dots,
-                     "projections": projections,
+                     "layout": layout,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
-                     "steps_per_s": batch / median, "flops": analytic_step_flops(separate_params, config, batch),
+                     "steps_per_s": batch / median, "flops": analytic_step_flops(stored_params, config, batch),
                      "xla_flops": xla_flops, "weight_bytes": weight_bytes,
                      "streamed_weight_bytes": streamed_bytes,
                      # launch-bound or not: device operations (on the GPU, kernels) per step, and time per one
@@ -269,7 +269,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
                                        compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
-    del params, layouts, separate_params
+    del params, layouts, stored_params
     return rows
 
 
@@ -293,8 +293,8 @@ def main() -> None:
     parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
                         help="merged: XLA's dot merger, which copies the weights it joins every step "
                              "(policy.gpu_compiler_options)")
-    parser.add_argument("--projections", nargs="+", default=["fused"], choices=PROJECTIONS,
-                        help="fused: the LLM's q/k/v and gate/up matmuls one each, as Policy runs it")
+    parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
+                        help="the parameters as Policy runs them (cronus.inference_params) or as stored")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
@@ -304,17 +304,17 @@ def main() -> None:
     rows = []
     for variant in args.variants:
         choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs, args.dots,
-                                         args.projections))
+                                         args.layout))
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
     print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
-          f"{'proj':>8} {'median ms':>10} "
+          f"{'layout':>9} {'median ms':>10} "
           f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
-              f"{r['graphs']:>10} {r['dots']:>8} {r['projections']:>8} "
+              f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} "
               f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
               f"{r['operations']:10d} {r['us_per_operation']:6.1f}")

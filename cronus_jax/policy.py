@@ -222,7 +222,7 @@ class Policy:
     `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
-    `self.params` hold the LLM's projections fused (`cronus.fuse_llm_projections`)."""
+    `self.params` are in the model's inference layout (`cronus.inference_params`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
@@ -234,10 +234,9 @@ class Policy:
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
         check_attention(attention)
-        # The LLM's projections fused once here, not by XLA in every step (which copies the weights it joins).
         self.model = cronus.CronusVLA(config, dtype, attention_impl=attention, dit_kernels=dit_kernels,
-                                      fused_projections=True)
-        self.params = cronus.fuse_llm_projections(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params))
+                                      inference_layout=True)
+        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cronus.inference_params(params))
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
         self.compiler_options = gpu_compiler_options(gemms, graphs)

@@ -216,8 +216,8 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     for row in (xla, reduce, pallas, reduce_lt):
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert sum(row["operations_by_kind"].values()) == row["operations"]
-        # policy.gpu_compiler_options' dots="separate", and the LLM's projections fused at load: no weights copied
-        assert row["dots"] == "separate" and row["projections"] == "fused"
+        # policy.gpu_compiler_options' dots="separate", and Policy's inference layout: no weights copied
+        assert row["dots"] == "separate" and row["layout"] == "inference"
         assert row["argument_concatenations"]["count"] == 0
     for row in (xla, reduce, pallas):
         assert row["operations_by_kind"]["fusion:__triton_nested_gemm_fusion"] > 100  # matmuls as Triton GEMMs

@@ -24,7 +24,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
-from cronus_jax.model.vision import AttentionPool, FusedFeaturizer, ViT, padded_token_count  # noqa: E402
+from cronus_jax.model.vision import (AttentionPool, FusedFeaturizer, ViT, fold_layer_scales,  # noqa: E402
+                                     padded_token_count)
 
 WIDTH, DEPTH, HEADS, MLP = 32, 3, 2, 64
 IMAGE, PATCH = 224, 14
@@ -281,6 +282,18 @@ def test_dino_matches_hf(dino, pixels):
     _close("dino final norm (all tokens)", normed, last)
     # The features must differ from block to block (the comparison is not trivially satisfied).
     assert np.max(np.abs(hs[-2] - hs[-1])) > 1e-1
+
+
+def test_dino_with_folded_layer_scales_matches_hf(dino, pixels):
+    """Policy's inference layout: each block's layer scales multiplied into the weights before them
+    (`fold_layer_scales`), the same features as HF's, which scales after."""
+    _, params, (hs, _, _) = dino
+    folded = fold_layer_scales(params)
+    model = ViT(DINO_CFG, folded_layer_scales=True)
+    _assert_same_tree(folded, model, jnp.zeros((1, IMAGE, IMAGE, 3)))
+    assert "ls1" in params["blocks_0"] and "ls1" not in folded["blocks_0"]
+    feat = jax.jit(lambda p, x: model.apply({"params": p}, x))(folded, jnp.asarray(pixels))
+    _close("dino folded block -2 patches", feat, hs[-2][:, 1 + REGISTERS:])
 
 
 def test_siglip_matches_hf(siglip, pixels):

@@ -46,19 +46,21 @@ def last_true_index(mask: jax.Array) -> jax.Array:
 
 
 class Backbone(nn.Module):
+    """`inference_layout`: see `cronus.CronusVLA`."""
+
     config: CronusConfig
     dtype: Dtype = jnp.float32
     remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
-    fused_projections: bool = False
+    inference_layout: bool = False
 
     def setup(self):
         c = self.config
         self.vision = FusedFeaturizer(c.dino, c.siglip, self.dtype, self.remat, self.attention_impl, self.scan_layers,
-                                      name="vision")
+                                      self.inference_layout, name="vision")
         self.projector = Projector(c.projector, c.llm.width, self.dtype, name="projector")
-        self.llm = CausalLM(c.llm, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.fused_projections,
+        self.llm = CausalLM(c.llm, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.inference_layout,
                             name="llm")
 
     def hidden_states(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array

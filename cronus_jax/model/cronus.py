@@ -20,6 +20,7 @@ from cronus_jax.model.config import DIT_KERNELS, CronusConfig
 from cronus_jax.model.dit import DiT
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
 from cronus_jax.model.llm import fuse_projections
+from cronus_jax.model.vision import fold_layer_scales
 from cronus_jax.model.modulator import Modulator
 
 Params = Any
@@ -38,8 +39,9 @@ class CronusVLA(nn.Module):
     the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py.
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way.
-    `fused_projections`: the LLM's q/k/v and gate/up matmuls one each, on parameters that
-    `fuse_llm_projections` made from the stored layout (inference: `Policy`)."""
+    `inference_layout`: runs on the parameters `inference_params` makes from the stored layout, the same model in
+    fewer GPU kernels: the LLM's q/k/v and gate/up matmuls one each, DINOv2's layer scales inside its weights
+    (`Policy`; training and checkpoints keep the stored, importers' layout)."""
 
     config: CronusConfig
     dtype: Dtype = jnp.float32
@@ -47,7 +49,7 @@ class CronusVLA(nn.Module):
     attention_impl: str = "xla"
     scan_layers: bool = False
     dit_kernels: str = "xla"
-    fused_projections: bool = False
+    inference_layout: bool = False
 
     def setup(self):
         c = self.config
@@ -57,7 +59,7 @@ class CronusVLA(nn.Module):
             raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
         check_remat(self.remat)
         self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers,
-                                 self.fused_projections, name="backbone")
+                                 self.inference_layout, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
         self.dit = DiT(c.decoder, self.dtype, self.remat, "xla", self.scan_layers, self.dit_kernels,
                        name="dit")
@@ -133,12 +135,15 @@ def abstract_params(model: CronusVLA) -> Params:
     return jax.eval_shape(lambda r: init_params(model, r), jax.random.key(0))
 
 
-def fuse_llm_projections(params: Params) -> Params:
-    """Variables of a `CronusVLA` in the stored (HF) layout -> those of `CronusVLA(..., fused_projections=True)`,
-    the same model; see `llm.fuse_projections`."""
+def inference_params(params: Params) -> Params:
+    """Variables of a `CronusVLA` in the stored layout -> those of `CronusVLA(..., inference_layout=True)`, the same
+    model: `llm.fuse_projections`, and `vision.fold_layer_scales` for both ViTs. Done once, outside the step:
+    joined inside it, XLA would copy the weights on every call."""
     inner = dict(params["params"])
     backbone = dict(inner["backbone"])
-    backbone["llm"] = fuse_projections(backbone["llm"])
+    vision = dict(backbone["vision"])
+    vision["dino"], vision["siglip"] = fold_layer_scales(vision["dino"]), fold_layer_scales(vision["siglip"])
+    backbone["llm"], backbone["vision"] = fuse_projections(backbone["llm"]), vision
     inner["backbone"] = backbone
     return {**params, "params": inner}
 

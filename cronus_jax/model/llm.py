@@ -47,7 +47,7 @@ def apply_rotary(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 class DecoderLayer(nn.Module):
     """`fused_projections`: q, k and v as one matmul (`qkv_proj`) and gate and up as another (`gate_up_proj`),
     the layout `fuse_projections` makes from HF's. One GPU kernel where there were three and two; the stored,
-    trained and imported layout stays HF's, so only inference uses it (`Policy`)."""
+    trained and imported layout stays HF's, so only inference uses it (`cronus.inference_params`, `Policy`)."""
 
     config: LLMConfig
     dtype: Dtype = jnp.float32
@@ -100,7 +100,8 @@ class CausalLM(nn.Module):
         c = self.config
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
         layer = rematerialized(DecoderLayer, self.remat)
-        self.layers = [layer(c, self.dtype, self.attention_impl, self.fused_projections, name=f"layers_{i}") for i in range(c.depth)]
+        self.layers = [layer(c, self.dtype, self.attention_impl, self.fused_projections, name=f"layers_{i}")
+                       for i in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
         if not c.tie_embeddings:
             self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, kernel_init=dense_init,

@@ -24,9 +24,13 @@ def padded_token_count(images: int, tokens: int) -> int:
 
 
 class ViTBlock(nn.Module):
+    """`folded_layer_scales`: the layer scales are already in the projection and fc2 weights (`fold_layer_scales`),
+    so each residual add is the matmul's cuBLAS epilogue rather than a kernel of its own (inference: `Policy`)."""
+
     config: ViTConfig
     dtype: Dtype = jnp.float32
     attention_impl: str = "xla"
+    folded_layer_scales: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, key_length: int | None = None) -> jax.Array:
@@ -34,7 +38,8 @@ class ViTBlock(nn.Module):
         c = self.config
 
         def residual(y: jax.Array, name: str) -> jax.Array:
-            return LayerScale(c.layer_scale, name=name)(y) if c.layer_scale is not None else y
+            scaled = c.layer_scale is not None and not self.folded_layer_scales
+            return LayerScale(c.layer_scale, name=name)(y) if scaled else y
 
         h = layer_norm(c.norm_eps, self.dtype, "norm1")(x)
         attn = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")
@@ -69,6 +74,7 @@ class ViT(nn.Module):
     """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`.
 
     `scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
+    `folded_layer_scales`: see `ViTBlock`.
     """
 
     config: ViTConfig
@@ -76,6 +82,7 @@ class ViT(nn.Module):
     remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    folded_layer_scales: bool = False
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
@@ -106,7 +113,8 @@ class ViT(nn.Module):
         key_length = tokens if padded > tokens else None
 
         block = rematerialized(ViTBlock, self.remat, static_argnums=(2,))
-        blocks = [block(c, self.dtype, self.attention_impl, name=f"blocks_{i}") for i in range(c.depth)]
+        blocks = [block(c, self.dtype, self.attention_impl, self.folded_layer_scales, name=f"blocks_{i}")
+                  for i in range(c.depth)]
         scan = self.scan_layers and not self.is_initializing()
         split = c.feature_block % c.depth + 1
         x = run_layers(blocks[:split], x, key_length, scan=scan)
@@ -127,9 +135,32 @@ class FusedFeaturizer(nn.Module):
     remat: bool | str = False
     attention_impl: str = "xla"
     scan_layers: bool = False
+    folded_layer_scales: bool = False
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
-        dino = ViT(self.dino, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="dino")(pixels)
-        siglip = ViT(self.siglip, self.dtype, self.remat, self.attention_impl, self.scan_layers, name="siglip")(pixels)
+        def vit(config: ViTConfig, name: str) -> ViT:
+            return ViT(config, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.folded_layer_scales,
+                       name=name)
+
+        dino, siglip = vit(self.dino, "dino")(pixels), vit(self.siglip, "siglip")(pixels)
         return jnp.concatenate([dino, siglip], axis=-1)
+
+
+def fold_layer_scales(vit_params: dict) -> dict:
+    """A `ViT`'s parameters -> those of `ViT(..., folded_layer_scales=True)`, the same function: each block's layer
+    scales multiplied into the output columns (and biases) of the matmul before them, `attn/proj` for `ls1` and
+    `mlp/fc2` for `ls2`, in float32. A ViT without layer scales (SigLIP) is returned unchanged."""
+    folded = dict(vit_params)
+    for name, block in vit_params.items():
+        if not (name.startswith("blocks_") and "ls1" in block):
+            continue
+        block = dict(block)
+        for scale, parent, dense in (("ls1", "attn", "proj"), ("ls2", "mlp", "fc2")):
+            gamma = jnp.asarray(block.pop(scale)["gamma"], jnp.float32)
+            layer = block[parent][dense]
+            block[parent] = {**block[parent], dense: {
+                key: (jnp.asarray(value, jnp.float32) * gamma).astype(jnp.asarray(value).dtype)
+                for key, value in layer.items()}}
+        folded[name] = block
+    return folded
