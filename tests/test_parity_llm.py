@@ -17,6 +17,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import LLMConfig  # noqa: E402
+from cronus_jax.model.cronus import inference_params  # noqa: E402
 from cronus_jax.model.llm import CausalLM, fuse_projections  # noqa: E402
 from cronus_jax.weights.hf_llm import llm_config_from_hf, llm_params_from_hf, llm_params_to_hf  # noqa: E402
 
@@ -164,6 +165,8 @@ def test_fused_projections_match_hf(case):
     _report(f"{case.config.family} fused logits, padded row", np.asarray(logits)[1, :n], case.hf_logits[1, :n])
     with pytest.raises(ValueError, match="layers_0 lack q_proj, k_proj, v_proj, gate_proj, up_proj"):
         fuse_projections(fused)
+    with pytest.raises(ValueError, match="lack params/backbone/{vision/dino, llm}"):
+        inference_params({"params": {"backbone": {"llm": case.params}}})
 
 
 def test_tied_checkpoint_into_untied_config():

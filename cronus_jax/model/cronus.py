@@ -139,6 +139,10 @@ def inference_params(params: Params) -> Params:
     """Variables of a `CronusVLA` in the stored layout -> those of `CronusVLA(..., inference_layout=True)`, the same
     model: `llm.fuse_projections`, and `vision.fold_layer_scales` for both ViTs. Done once, outside the step:
     joined inside it, XLA would copy the weights on every call."""
+    backbone = params.get("params", {}).get("backbone", {}) if hasattr(params, "get") else {}
+    if "llm" not in backbone or "dino" not in backbone.get("vision", {}):
+        raise ValueError("CronusVLA parameters lack params/backbone/{vision/dino, llm}; expected the variables "
+                         "`CronusVLA.init` makes.")
     inner = dict(params["params"])
     backbone = dict(inner["backbone"])
     vision = dict(backbone["vision"])
