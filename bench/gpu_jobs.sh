@@ -123,11 +123,18 @@ for name in "$@"; do
     exit 2
   fi
 done
+# A GPU machine whose JAX cannot reach the card would time every job on the CPU: stop instead.
+if command -v nvidia-smi > /dev/null && ! python -c "import jax, sys; sys.exit(jax.default_backend() != 'gpu')" \
+    > "$results/backend.log" 2>&1; then
+  echo "gpu_jobs.sh: nvidia-smi sees a GPU but JAX runs on the CPU; see $results/backend.log." >&2
+  exit 3
+fi
 for name in "$@"; do
   start=$(date +%s)
   # Training jobs may use 95% of the card; the others keep JAX's default share, which leaves PyTorch's jobs room.
   case $name in train_*|scal*) fraction=0.95 ;; *) fraction=0.75 ;; esac
-  export XLA_CLIENT_MEM_FRACTION=$fraction XLA_PYTHON_CLIENT_MEM_FRACTION=$fraction
+  # Only the current name: given both, jax 0.11's CUDA plugin refuses to start and JAX falls back to the CPU.
+  export XLA_CLIENT_MEM_FRACTION=$fraction
   XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
     > "$results/$name.log" 2>&1
   echo "$name rc=$? seconds=$(( $(date +%s) - start ))" | tee -a "$results/jobs.txt"
