@@ -51,10 +51,10 @@ flags.DEFINE_enum("execution", "ensemble", ["ensemble", "chunk"], "adaptive ense
 flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the Google robot)")
 flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
 flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
-flags.DEFINE_enum("dit_kernels", "xla", list(DIT_KERNELS),
+flags.DEFINE_enum("dit_kernels", "reduce", list(DIT_KERNELS),
                   "the DiT attentions as XLA's matmuls, XLA's fused products and sums, or Pallas kernels (GPU)")
 flags.DEFINE_enum("attention", "xla", ["xla", "cudnn"], "the backbone's attention: XLA's or cuDNN's (GPU)")
-flags.DEFINE_enum("gemms", "xla", ["xla", "cublaslt"], "the matmuls as XLA's Triton GEMMs or cuBLASLt calls (GPU)")
+flags.DEFINE_enum("gemms", "cublaslt", ["xla", "cublaslt"], "the matmuls as cuBLASLt calls or XLA's Triton GEMMs (GPU)")
 flags.DEFINE_enum("graphs", "serial", ["serial", "concurrent"],
                   "CUDA-graph kernels one after another, or ordered only by the buffers they share (GPU)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")

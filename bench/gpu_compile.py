@@ -53,9 +53,9 @@ from cronus_jax.train.loop import setup  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations, parse_computations  # noqa: E402
-from inference import LAYOUTS, PROMPT_TOKENS, control_step  # noqa: E402
+from inference import LAYOUTS, PROMPT_TOKENS, compiled_memory_gib, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
-from train_step import bench_config, compiled_memory_gib, synthetic_batch  # noqa: E402
+from train_step import bench_config, synthetic_batch  # noqa: E402
 
 # An H100 SXM5 80 GB (compute capability 9.0): the properties XLA's GPU compiler reads to choose fusions,
 # tiles and kernels. cuDNN 9.10 is what the image's CUDA 12 stack carries; XLA asks for >= 8.9 to emit
@@ -198,7 +198,7 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[1])
     parser.add_argument("--dit-kernels", nargs="+", default=list(DIT_KERNELS), choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
-    parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
+    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
                         help="how the matmuls compile (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
                         help="how CUDA-graph kernels are ordered (policy.gpu_compiler_options)")

@@ -94,6 +94,15 @@ def peak_memory_gib() -> float | None:
     return None if peak is None else peak / 2**30
 
 
+def compiled_memory_gib(memory) -> float | None:
+    """What XLA's buffer assignment holds at once for the compiled step (arguments, outputs and temporaries,
+    donated buffers counted once), known before it runs; None where the backend does not say."""
+    if memory is None:
+        return None
+    held = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
+    return (held - memory.alias_size_in_bytes) / 2**30
+
+
 def gib(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
@@ -205,7 +214,7 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str, str, str]] = (
-                      ("xla", "xla", "xla", "serial", "separate", "inference"),),
+                      ("xla", "reduce", "cublaslt", "serial", "separate", "inference"),),
                   profile_steps: int = 0) -> list[dict]:
     """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, layout) of `kernel_choices`, all on
     the same random weights drawn once (the choices share one parameter tree; the "inference" layout gets it
@@ -222,7 +231,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     streamed_bytes = used_weight_bytes(stored_params, config, 2, dit_reads=config.diffusion.sample_steps)
     layouts = {"stored": stored_params}
     if any(choice[-1] == "inference" for choice in kernel_choices):
-        layouts["inference"] = jax.block_until_ready(jax.jit(cronus.inference_params)(stored_params))
+        # Eagerly: the untouched leaves stay the stored ones, not a second copy of every weight.
+        layouts["inference"] = jax.block_until_ready(cronus.inference_params(stored_params))
     rows = []
     for batch, (attention, dit_kernels, gemms, graphs, dots, layout) in itertools.product(batches, kernel_choices):
         model, params = models[attention, dit_kernels, layout], layouts[layout]
@@ -262,7 +272,9 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "operations": operations["operations"], "us_per_operation": 1e6 * median / operations["operations"],
                      "operations_by_kind": dict(list(operations["by_kind"].items())[:8]),
                      "operations_by_part": operations_by_part(compiled.as_text()),
-                     "peak_memory_gib": peak_memory_gib()})
+                     # the process's peak so far, and the compiled step's own buffers
+                     "peak_memory_gib": peak_memory_gib(),
+                     "planned_memory_gib": compiled_memory_gib(compiled.memory_analysis())})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters,
                                           policy.gpu_compiler_options(gemms, graphs, dots)))
@@ -283,9 +295,9 @@ def main() -> None:
     # Several values of these six: every combination, each a row, on the same weights in this one process.
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS,
                         help="cudnn: the backbone's attentions as cuDNN's fused kernel")
-    parser.add_argument("--dit-kernels", nargs="+", default=["xla"], choices=DIT_KERNELS,
+    parser.add_argument("--dit-kernels", nargs="+", default=["reduce"], choices=DIT_KERNELS,
                         help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels")
-    parser.add_argument("--gemms", nargs="+", default=["xla"], choices=policy.GEMMS,
+    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
                         help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
                         help="concurrent: CUDA-graph kernels ordered only by the buffers they share "

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import device_ceilings, forward_flops, gib, peak_memory_gib, random_params, timed  # noqa: E402
+from inference import (compiled_memory_gib, device_ceilings, forward_flops, gib, peak_memory_gib,  # noqa: E402
+                       random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
@@ -51,15 +52,6 @@ def analytic_train_flops(params, config, stage: str, batch: int) -> float:
     if stage == "pretrain":
         return float(batch * 3 * (frame + 2 * TEXT_TOKENS * config.llm.vocab_size * config.llm.width))
     return float(batch * (3 * frame + config.num_past_frames * frame + 3 * config.diffusion.repeated_steps * head))
-
-
-def compiled_memory_gib(memory) -> float | None:
-    """What XLA's buffer assignment holds at once for the compiled step (arguments, outputs and temporaries,
-    donated buffers counted once), known before it runs; None where the backend does not say."""
-    if memory is None:
-        return None
-    held = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
-    return (held - memory.alias_size_in_bytes) / 2**30
 
 
 def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_policy: str | None):

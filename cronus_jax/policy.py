@@ -219,15 +219,17 @@ class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
-    `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only).
+    `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
+    as fast as XLA's at batch 1, 20% faster at batch 64). The defaults ("reduce" DiT, cuBLASLt, serial graphs, separate
+    dots) were the fastest qwen05b step measured on an H100: 10.7 ms against 12.2 ms for XLA's (BENCHMARKS.md).
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
     `self.params` are in the model's inference layout (`cronus.inference_params`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "xla", attention: str = "xla",
-                 gemms: str = "xla", graphs: str = "serial"):
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "reduce", attention: str = "xla",
+                 gemms: str = "cublaslt", graphs: str = "serial"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7

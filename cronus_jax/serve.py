@@ -165,13 +165,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--crop_area", type=float, default=1.0,
                         help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
-    parser.add_argument("--dit_kernels", default="xla",
-                        help="'xla' (batched matmuls), 'reduce' (fused products and sums: fewer GPU kernels), or "
+    parser.add_argument("--dit_kernels", default="reduce",
+                        help="'reduce' (fused products and sums: fewer GPU kernels), 'xla' (batched matmuls), or "
                              "'pallas' (Pallas kernels, NVIDIA GPUs): how the DiT's attentions compile")
     parser.add_argument("--attention", default="xla",
                         help="'xla', or 'cudnn': the backbone's attention as cuDNN's fused kernel (NVIDIA GPUs)")
-    parser.add_argument("--gemms", default="xla",
-                        help="'xla', or 'cublaslt': every matmul a cuBLASLt call with its epilogue (NVIDIA GPUs)")
+    parser.add_argument("--gemms", default="cublaslt",
+                        help="'cublaslt' (every matmul a cuBLASLt call with its epilogue), or 'xla' (Triton GEMMs); "
+                             "NVIDIA GPUs, no effect elsewhere")
     parser.add_argument("--graphs", default="serial",
                         help="'serial', or 'concurrent': CUDA-graph kernels ordered only by the buffers they share, so "
                              "independent ones run at once (NVIDIA GPUs)")

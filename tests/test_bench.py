@@ -41,7 +41,7 @@ def test_inference_bench_reports_latency_floors_and_flops():
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
     # Each batch with each DiT attention, on the same weights: the same arithmetic and bytes, other kernels.
     assert [(r["variant"], r["batch"], r["dit_kernels"], r["gemms"], r["graphs"]) for r in result["rows"]] == [
-        ("tiny", b, k, "xla", "serial") for b in (1, 2) for k in ("xla", "reduce")]
+        ("tiny", b, k, "cublaslt", "serial") for b in (1, 2) for k in ("xla", "reduce")]  # Policy's GPU defaults
     for xla, reduce in zip(result["rows"][::2], result["rows"][1::2]):
         assert (reduce["flops"], reduce["weight_bytes"]) == (xla["flops"], xla["weight_bytes"])
         assert reduce["operations_by_kind"] != xla["operations_by_kind"]
@@ -51,6 +51,7 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
         assert r["actions_finite"]  # a bench on NaNs (e.g. token ids past the vocabulary) is no measurement
         assert r["peak_memory_gib"] is None  # CPU keeps no device memory statistics
+        assert _positive(r["planned_memory_gib"])  # the compiled step's own buffers
         assert r["operations"] >= sum(r["operations_by_kind"].values()) > 0
         assert sum(r["operations_by_part"].values()) == r["operations"]
         assert r["us_per_operation"] == pytest.approx(1e3 * r["median_ms"] / r["operations"])
@@ -206,11 +207,11 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     their bias, GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16
     tanh that Triton refuses, in an earlier kernel.)"""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
-                       "reduce", "pallas")
+                       "reduce", "pallas", "--gemms", "xla")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
     xla, reduce, pallas = result["rows"]
-    reduce_lt, = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "reduce",
-                           "--gemms", "cublaslt")["rows"]
+    reduce_lt, = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "reduce")[
+        "rows"]  # Policy's defaults
     assert [(r["dit_kernels"], r["gemms"]) for r in (xla, reduce, pallas, reduce_lt)] == [
         ("xla", "xla"), ("reduce", "xla"), ("pallas", "xla"), ("reduce", "cublaslt")]
     for row in (xla, reduce, pallas, reduce_lt):

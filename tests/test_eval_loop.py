@@ -177,7 +177,9 @@ def test_gemms_and_graphs_reach_the_rollout_compile(bundle):
     assert loop.compiler_options == gpu_compiler_options("cublaslt", "concurrent") == {
         "xla_gpu_enable_triton_gemm": False, "xla_gpu_enable_cublaslt": True,
         "xla_gpu_command_buffer_scheduling_mode": "CONCURRENT", "xla_gpu_dot_merger_threshold_mb": 0}
-    assert policy_loop.learned_policy(Policy.load(bundle), _env()).compiler_options == {
+    # cuBLASLt is the default (the fastest step measured on an H100); gemms="xla" leaves XLA its GEMMs.
+    assert policy_loop.learned_policy(Policy.load(bundle), _env()).compiler_options == gpu_compiler_options("cublaslt")
+    assert policy_loop.learned_policy(Policy.load(bundle, gemms="xla"), _env()).compiler_options == {
         "xla_gpu_dot_merger_threshold_mb": 0}
     trials = {"trial_id": jnp.arange(2), "episode_steps": jnp.full((2,), 3)}
     good = dataclasses.replace(rollout.random_policy(), compiler_options=loop.compiler_options)
