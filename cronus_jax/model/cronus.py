@@ -20,8 +20,8 @@ from cronus_jax.model.config import DIT_KERNELS, CronusConfig
 from cronus_jax.model.dit import DiT
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
 from cronus_jax.model.llm import fuse_projections
-from cronus_jax.model.vision import fold_layer_scales
 from cronus_jax.model.modulator import Modulator
+from cronus_jax.model.vision import fold_layer_scales
 
 Params = Any
 DecoderCondition = tuple[jax.Array, tuple, jax.Array]  # see CronusVLA.decoder_condition
