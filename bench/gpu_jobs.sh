@@ -35,12 +35,14 @@ job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # kernels (BENCHMARKS.md); the scanned row is 2026-12-17's 0.233 s.
 job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
 --out {out}"
-# Unrolled, no remat, at the largest batches an H100 holds: bench/gpu_compile.py --train planned 61.0 and 62.6 GiB
+# Unrolled, no remat, at the largest batch an H100 holds: bench/gpu_compile.py --train planned 61.0 and 62.6 GiB
 # peaks at 32 and 48 (77.2 at 64), more than the 75% of the card JAX takes by default (the training jobs take 95%).
-job train_post_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 48 \
+# Batch 48 ran out of memory on 2026-12-21 (one 55 GiB allocation failed), so 32 is the largest.
+job train_post_fit 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 \
 --profile 2 --out {out}"
 # Stage 1 unrolled, no remat: planned peaks 60.3 and 62.1 GiB at batches 32 and 48 (79.5 at 64, too much).
-job train_pre   400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 32 48 --out {out}"
+job train_pre   300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 32 --profile 2 \
+--out {out}"
 # Layer stacks as lax.scan: one compiled layer per stack instead of ~90; does the step then compile in time to autotune?
 # (Without autotuning it compiled in under 50 s on the H100; batch 16 ran out of memory without remat.)
 job train_scan  400 "" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --scan-layers --out {out}"
@@ -50,7 +52,8 @@ job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
 job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --profile 2 --out {out}"
 job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --profile 2 --out {out}"
-job train_cudnn 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --attention cudnn --out {out}"
+job train_cudnn 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 --attention cudnn \
+--profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 # inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)

@@ -24,8 +24,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
-from cronus_jax.model.vision import (AttentionPool, FusedFeaturizer, ViT, fold_layer_scales,  # noqa: E402
-                                     padded_token_count)
+from cronus_jax.model.vision import (AttentionPool, FusedFeaturizer, PatchEmbed, ViT,  # noqa: E402
+                                     fold_layer_scales, padded_token_count)
 
 WIDTH, DEPTH, HEADS, MLP = 32, 3, 2, 64
 IMAGE, PATCH = 224, 14
@@ -323,3 +323,22 @@ def test_fused_featurizer_matches_hf(dino, siglip, pixels):
     want = np.concatenate([dino[2][0][-2][:, 1 + REGISTERS:], siglip[2][0][-2]], axis=-1)
     assert want.shape == (BATCH, NUM_PATCHES, 2 * WIDTH)
     _close("fused featurizer", ours, want)
+
+
+def test_patch_embed_matches_torch_conv_on_a_non_square_image():
+    """The reshape-and-matmul patch embedding is torch's stride-p convolution, patches in row-major order."""
+    rng = np.random.default_rng(3)
+    image = rng.normal(size=(2, 2 * PATCH, 3 * PATCH, 3)).astype(np.float32)
+    kernel = rng.normal(size=(PATCH, PATCH, 3, WIDTH)).astype(np.float32)  # HWIO, as nn.Conv stores it
+    bias = rng.normal(size=(WIDTH,)).astype(np.float32)
+    ours = PatchEmbed(WIDTH, PATCH).apply({"params": {"kernel": kernel, "bias": bias}}, jnp.asarray(image))
+    conv = torch.nn.functional.conv2d(torch.from_numpy(image).permute(0, 3, 1, 2),
+                                      torch.from_numpy(kernel).permute(3, 2, 0, 1), torch.from_numpy(bias),
+                                      stride=PATCH)
+    expected = conv.flatten(2).transpose(1, 2).numpy()  # (N, 2 * 3 patches, width)
+    np.testing.assert_allclose(np.asarray(ours), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_patch_embed_rejects_an_image_that_is_not_whole_patches():
+    with pytest.raises(ValueError, match=r"image of 28x30 pixels: expected a multiple of the patch size 14"):
+        PatchEmbed(WIDTH, PATCH).init(jax.random.key(0), jnp.zeros((1, 28, 30, 3)))

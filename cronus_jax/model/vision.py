@@ -70,6 +70,33 @@ class AttentionPool(nn.Module):
         return (y + Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h))[:, 0]
 
 
+class PatchEmbed(nn.Module):
+    """Non-overlapping patches times one matrix: the stride-`patch` convolution as a reshape and a matmul.
+
+    Parameters are nn.Conv's (`kernel` (p, p, C, width), `bias`), so checkpoints and importers are unchanged. As a
+    convolution, cuDNN without autotuning took 92 ms for the two towers' kernel gradients in a batch-32 training step
+    on an H100 (BENCHMARKS.md); as a matmul it is an ordinary GEMM.
+    """
+
+    width: int
+    patch: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """x: (N, H, W, C) with H and W multiples of `patch`. Returns (N, H/p * W/p, width), row-major patches."""
+        n, h, w, channels = x.shape
+        p = self.patch
+        if h % p or w % p:
+            raise ValueError(f"image of {h}x{w} pixels: expected a multiple of the patch size {p} on each side")
+        kernel = self.param("kernel", dense_init, (p, p, channels, self.width))
+        bias = self.param("bias", nn.initializers.zeros, (self.width,))
+        patches = x.reshape(n, h // p, p, w // p, p, channels).transpose(0, 1, 3, 2, 4, 5)
+        patches = patches.reshape(n, (h // p) * (w // p), p * p * channels)
+        y = patches @ kernel.reshape(p * p * channels, self.width).astype(self.dtype)
+        return y + bias.astype(self.dtype)
+
+
 class ViT(nn.Module):
     """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`.
 
@@ -91,10 +118,8 @@ class ViT(nn.Module):
         mean = jnp.asarray(c.pixel_mean, jnp.float32)
         std = jnp.asarray(c.pixel_std, jnp.float32)
         x = ((pixels.astype(jnp.float32) - mean) / std).astype(self.dtype)
-        x = nn.Conv(c.width, (c.patch_size, c.patch_size), strides=c.patch_size, padding="VALID",
-                    dtype=self.dtype, kernel_init=dense_init, name="patch_embed")(x)
+        x = PatchEmbed(c.width, c.patch_size, self.dtype, name="patch_embed")(x)
         n = x.shape[0]
-        x = x.reshape(n, -1, c.width)
         pos = self.param("pos_embed", dense_init, (1, c.num_patches, c.width))
         x = x + pos.astype(x.dtype)
         # Prefix tokens carry no position embedding (timm's `no_embed_class` layout of DINOv2-reg).
