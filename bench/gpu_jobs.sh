@@ -52,6 +52,10 @@ job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
 job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --profile 2 --out {out}"
 job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --profile 2 --out {out}"
+# GEMM autotuning back on with Triton's GEMMs still off, so only cuBLAS's algorithms are timed (with Triton's,
+# the step did not compile in 235 s).
+job train_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b --stage post_train \
+--batches 32 --out {out}"
 job train_cudnn 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 --attention cudnn \
 --profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
@@ -113,6 +117,8 @@ job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 -
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
+# torch.compile alone at train_post_fit's batch (its first step, compiling, took 199 s at batch 16 on 2026-12-21).
+job torch_train_compile 330 "" "bench/torch_baseline.py --train --train_batches 32 --modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"

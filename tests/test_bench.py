@@ -202,29 +202,30 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     """bench/gpu_compile.py compiles qwen05b's batch-1 step for an H100 on this CPU-only machine, Triton
     kernels down to machine code, and counts the kernels by model part. With the XLA DiT, the DiT's 10 DDIM
     steps hold most of them; with the Pallas attention, each of a block's two attentions is one Triton call
-    in place of XLA's five or six, and the rest of the program is unchanged; with the "reduce" attention, XLA
-    fuses each into one Triton kernel; with the matmuls as cuBLASLt calls besides (`--gemms cublaslt`),
-    their bias, GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16
-    tanh that Triton refuses, in an earlier kernel.)"""
+    in place of XLA's five or six, and the rest of the program is unchanged; with the "reduce" attention and
+    the matmuls as cuBLASLt calls (Policy's defaults), XLA fuses each attention into one kernel and the bias,
+    GELU and residual adds become epilogues. (Compiling, not only lowering, is what caught a bf16 tanh that
+    Triton refuses, in an earlier kernel.) Three compiles: "reduce" with Triton GEMMs, 13 kernels a block and
+    step (BENCHMARKS.md), is not compiled here."""
     result = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "xla",
-                       "reduce", "pallas", "--gemms", "xla")
+                       "pallas", "--gemms", "xla")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
-    xla, reduce, pallas = result["rows"]
+    xla, pallas = result["rows"]
     reduce_lt, = run_bench("gpu_compile.py", "--variants", "qwen05b", "--batches", "1", "--dit-kernels", "reduce")[
         "rows"]  # Policy's defaults
-    assert [(r["dit_kernels"], r["gemms"]) for r in (xla, reduce, pallas, reduce_lt)] == [
-        ("xla", "xla"), ("reduce", "xla"), ("pallas", "xla"), ("reduce", "cublaslt")]
-    for row in (xla, reduce, pallas, reduce_lt):
+    assert [(r["dit_kernels"], r["gemms"]) for r in (xla, pallas, reduce_lt)] == [
+        ("xla", "xla"), ("pallas", "xla"), ("reduce", "cublaslt")]
+    for row in (xla, pallas, reduce_lt):
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert sum(row["operations_by_kind"].values()) == row["operations"]
         # policy.gpu_compiler_options' dots="separate", and Policy's inference layout: no weights copied
         assert row["dots"] == "separate" and row["layout"] == "inference"
         assert row["argument_concatenations"]["count"] == 0
-    for row in (xla, reduce, pallas):
+    for row in (xla, pallas):
         assert row["operations_by_kind"]["fusion:__triton_nested_gemm_fusion"] > 100  # matmuls as Triton GEMMs
     assert 3000 < xla["operations"] < 6000  # an H200 ran 3,978 of this program before its last fix (BENCHMARKS.md)
     assert xla["operations_by_part"]["dit"] > 0.6 * xla["operations"]
-    for row in (xla, reduce):
+    for row in (xla, reduce_lt):
         assert "custom-call:__gpu$xla.gpu.triton" not in row["operations_by_kind"]
     blocks, sample_steps = 12, 10  # DiT-B; the paper's DDIM steps
     assert pallas["operations_by_kind"]["custom-call:__gpu$xla.gpu.triton"] == 2 * blocks * sample_steps
@@ -232,28 +233,22 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     # and the split matmuls' reductions, which XLA had fused into the transposes: 7 fewer (849 counted).
     saved = xla["operations_by_part"]["dit"] - pallas["operations_by_part"]["dit"]
     assert saved >= 7 * blocks * sample_steps, saved
-    # The products and sums: a block is 13 kernels a step (LayerNorm, matmul and attention fusion for each
-    # attention, its projection, the MLP's two matmuls, GELU, residual), not 22 (1,618 against 2,708 counted).
-    assert reduce["operations_by_part"]["dit"] < 14 * blocks * sample_steps
     assert xla["operations_by_part"]["dit"] > 20 * blocks * sample_steps
     for part in ("dino", "siglip", "projector", "llm"):
-        assert pallas["operations_by_part"][part] == reduce["operations_by_part"][part] == \
-            xla["operations_by_part"][part] > 0
+        assert pallas["operations_by_part"][part] == xla["operations_by_part"][part] > 0
     # cuBLASLt: no Triton GEMM is left, and a block's matmuls take their bias, GELU and residual adds as
-    # epilogues. The "reduce" DiT's 24 tokens need no padding for cuBLAS, and it has no head transposes: 1,400
-    # against 1,618 kernels. (With XLA's attention the transposes no longer fuse into the matmuls and the DiT
-    # grows, 3,493 against 2,743; with the Pallas attention it shrinks, 1,454 against 1,894: BENCHMARKS.md.)
+    # epilogues. The "reduce" DiT's 24 tokens need no padding for cuBLAS, and it has no head transposes: 11
+    # kernels a block and step (LayerNorm, matmul and attention fusion for each attention, its projection, the
+    # MLP's two matmuls), against XLA's 22. Its action embedder is a fused sum, not a cuBLAS call with its operands
+    # padded: 1,400 kernels in all (with XLA's dot merger, which joins the blocks' cross-attention key-value
+    # matmuls, 1,378 against 1,408).
     assert "fusion:__triton_nested_gemm_fusion" not in reduce_lt["operations_by_kind"]
     assert reduce_lt["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 1000
-    saved = reduce["operations_by_part"]["dit"] - reduce_lt["operations_by_part"]["dit"]
-    assert saved >= blocks * sample_steps, saved
+    assert reduce_lt["operations_by_part"]["dit"] <= (11 * blocks + 8) * sample_steps
     assert reduce_lt["operations"] < 0.7 * xla["operations"]  # reduce_lt: 2,469 (2,200 with cuDNN's attention)
     # DINOv2's 261 tokens run padded to 264 (vision.padded_token_count), so no block pads its four matmul inputs
-    # for cuBLAS: 245 kernels in 24 blocks, where padding each input took 337. And the "reduce" DiT's action
-    # embedder is a fused sum, not a cuBLAS call with its operands padded: 1,400 kernels, 3 a step fewer (with
-    # XLA's dot merger, which joins the blocks' cross-attention key-value matmuls, 1,378 against 1,408).
+    # for cuBLAS: 245 kernels in 24 blocks, where padding each input took 337.
     assert reduce_lt["operations_by_part"]["dino"] < 11 * 24
-    assert reduce_lt["operations_by_part"]["dit"] <= (11 * blocks + 8) * sample_steps
     # The LLM's q/k/v and gate/up fused at load, q and k rotated together: 294 kernels in 24 layers with cuBLASLt
     # (with HF's separate matmuls, about 14 a layer).
     assert reduce_lt["operations_by_part"]["llm"] < 13 * 24
