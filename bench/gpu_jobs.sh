@@ -117,8 +117,9 @@ job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 -
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
-# torch.compile alone at train_post_fit's batch (its first step, compiling, took 199 s at batch 16 on 2026-12-21).
-job torch_train_compile 330 "" "bench/torch_baseline.py --train --train_batches 32 --modes compile --out {out}"
+# torch.compile alone at train_post_fit's batch. Its first step compiles: 199 s at batch 16 on an H100, more than 330 s
+# at batch 32 on an H200 (2026-12-21).
+job torch_train_compile 540 "" "bench/torch_baseline.py --train --train_batches 32 --modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"
