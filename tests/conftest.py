@@ -17,6 +17,12 @@ enable_compilation_cache(min_compile_time_s=0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def pytest_collection_modifyitems(items):
+    """Tests marked `slow` (over 100 s in CI) run first, so that neither xdist worker ends the run alone on one of
+    them while the other idles; `--dist worksteal` then moves the fast tests to whichever worker is free."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: the rest keep their order
+
+
 @pytest.fixture(scope="session")
 def tiny_config():
     from cronus_jax.model.config import CronusConfig

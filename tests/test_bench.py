@@ -198,6 +198,7 @@ def test_executed_operations_count_loop_bodies_per_iteration():
         executed_operations("HloModule empty")
 
 
+@pytest.mark.slow
 def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     """bench/gpu_compile.py compiles qwen05b's batch-1 step for an H100 on this CPU-only machine, Triton
     kernels down to machine code, and counts the kernels by model part. With the XLA DiT, the DiT's 10 DDIM
@@ -366,6 +367,7 @@ def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copie
         assert gpu_compile.argument_concatenations(text)["count"] == 0
 
 
+@pytest.mark.slow
 def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_copies():
     """`bench/gpu_compile.py --train` compiles the post-training step for an H100 on this CPU: scanned, the layer
     stacks save each layer's activations into stacked residuals (dynamic-update-slice kernels) that the unrolled
@@ -494,6 +496,7 @@ def test_matmul_flops_counts_scan_bodies_per_step_and_the_costliest_branch():
     assert matmul_flops(loop.jaxpr)[2] == 1  # counted once and reported: its trip count is unknown
 
 
+@pytest.mark.slow
 def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(tmp_path):
     """bench/scaling.py on 8 fake CPU devices, mesh data 2 x fsdp 4: the steps' losses and parameters equal
     one device's with the same global batch, and a checkpoint written by the 8-device state restores
@@ -523,6 +526,7 @@ def test_scaling_bench_on_eight_devices_equals_one_device_and_restores_onto_one(
     np.testing.assert_allclose(check["next_loss_restored_one"], check["next_loss_many"], rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_sim_bench_reads_every_rendered_frame():
     """bench/sim.py's rendered rows and bench/eval.py's expert baseline time the rendering only if
     something reads the frames: XLA drops work whose result nobody uses, and the scripted expert never
@@ -564,6 +568,7 @@ def test_sim_bench_reads_every_rendered_frame():
     np.testing.assert_allclose(means[:, 0], expected, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_eval_bench_times_the_policy_in_the_loop():
     """bench/eval.py (the GPU job `eval`) at the tiny model: disturbed, rendered rollouts with the learned
     policy in the loop, reported as env steps/s and trials per minute of 60-step trials."""

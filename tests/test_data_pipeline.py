@@ -282,6 +282,7 @@ def test_tensorflow_stays_out_of_the_runtime():
     assert out.stdout.strip().splitlines()[-1] == "False"
 
 
+@pytest.mark.slow
 def test_the_sim_source_generates_real_expert_demos_once_then_reuses_them(tmp_path, monkeypatch):
     """data.source='sim' (the tiny default): MJX experts -> RLDS in the cache -> training; a second run reuses
     the finished set (no simulation), and a half-written one is never taken for it."""

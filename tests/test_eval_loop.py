@@ -218,6 +218,7 @@ def test_bad_inference_settings_are_refused():
         policy_loop.load_policy("/nonexistent/bundle")
 
 
+@pytest.mark.slow
 def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_path):
     """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line."""
     out = tmp_path / "or"

@@ -158,6 +158,7 @@ def test_bridge_trials_are_the_papers_layout(bridge_env):
     assert bridge.INSTRUCTIONS[2] == "stack the green block on the yellow block"
 
 
+@pytest.mark.slow
 def test_bridge_same_key_gives_bit_identical_states_and_brax_wrappers_work(bridge_env):
     from brax.envs.wrappers.training import AutoResetWrapper, EpisodeWrapper, VmapWrapper
 
@@ -201,6 +202,7 @@ def _expert_or_random(env):
     return rollout.BatchPolicy(init=expert.init, step=step)
 
 
+@pytest.mark.slow
 def test_bridge_expert_succeeds_and_random_does_not(bridge_env):
     ids = np.asarray([0, 30, 53, 77, 0, 53])  # the expert on one trial per task (both orientations), then random
     chance = np.asarray([False] * 4 + [True] * 2)

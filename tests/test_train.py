@@ -183,6 +183,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_one_process_with_two_devices(tmp_path):
     """train.py --distributed: 2 CPU processes (gloo), each feeding its own half of the global batch,
     give the params of one process over 2 devices with the same global batch."""
