@@ -9,7 +9,7 @@ Two checks on the GPU training numbers that need no GPU:
 - the bf16 policy holds at full size: a matmul with a float32 operand runs at a fraction of the bf16 rate
   on the GPU, so the share of FLOPs that is not bf16 x bf16 bounds what such matmuls can cost;
 - the FLOPs that `bench/train_step.py`'s MFU divides by (counted from the weights) against this independent
-  count of every `dot_general` the step executes, backward pass included;
+  count of every `dot_general` the step executes, backward pass included, dead code not;
 - what a remat policy costs: with `--remat-policy`, the count includes the matmuls recomputed in the
   backward pass (the analytic count, and MFU, leave them out).
 The last line printed is the whole result as one JSON object.
@@ -25,6 +25,7 @@ from collections import Counter
 from pathlib import Path
 
 import jax
+from jax._src.interpreters import partial_eval
 from jax.extend import core as jax_core
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -78,11 +79,16 @@ def matmul_flops(jaxpr, times: float = 1.0) -> tuple[Counter, Counter, int]:
 
 
 def step_jaxpr(variant: str, stage: str, batch: int, scan_layers: bool, precision: str, remat_policy: str | None):
-    """The jitted training step of `bench/train_step.py` (one device), traced on abstract values."""
+    """The jitted training step of `bench/train_step.py` (one device), traced on abstract values, less the
+    equations no output depends on: each ViT's blocks after its feature block, final norm and pooling head are
+    traced, so that their parameters exist, and XLA drops them (tiny: 8% of the traced matmul FLOPs)."""
     config = bench_config(variant, stage, batch, scan_layers, remat_policy)
     config.train.precision = precision
     s, params, state, data = abstract_step(config)
-    return jax.make_jaxpr(s.step_fn)(state, data), params, s.plan.model_config
+    closed = jax.make_jaxpr(s.step_fn)(state, data)
+    # jax has no public dead-code elimination for jaxprs; this is the pass its own lowering runs.
+    used, _ = partial_eval.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
+    return jax_core.ClosedJaxpr(used, closed.consts), params, s.plan.model_config
 
 
 def main() -> None:
