@@ -130,11 +130,12 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
 
 
 def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train",
-                       remat_policy: str | None = None):
+                       remat_policy: str | None = None, attention: str = "xla"):
     """bench/train_step.py's training step (AdamW; each layer rematerialised keeping what `remat_policy` names, or
-    no remat if None) on one `device`, with Triton GEMMs off as the GPU jobs run it: without autotuning XLA finds
-    no Triton tile for some of its matmuls."""
+    no remat if None; the backbone's attention as `attention`) on one `device`, with Triton GEMMs off as the GPU
+    jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
     config = bench_config(variant, stage, batch, scan_layers, remat_policy)
+    config.train.attention = attention
     s = setup(config, devices=[device])
     params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
     placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
@@ -255,26 +256,28 @@ def main() -> None:
 
 def train_rows(args, device: jax.Device) -> None:
     rows = []
-    for variant, layers, remat, batch in itertools.product(args.variants, args.layers, args.remat, args.batches):
+    for variant, layers, remat, attention, batch in itertools.product(args.variants, args.layers, args.remat,
+                                                                       args.attention, args.batches):
         start = time.perf_counter()
         compiled = compile_train_step(variant, batch, device, layers == "scanned", args.stage,
-                                      remat_policy=None if remat == "none" else remat)
+                                      remat_policy=None if remat == "none" else remat, attention=attention)
         hlo_text = compiled.as_text()
         rows.append({"variant": variant, "stage": args.stage, "per_device_batch": batch, "layers": layers,
-                     "remat": remat, "compile_s": time.perf_counter() - start,
+                     "remat": remat, "attention": attention, "compile_s": time.perf_counter() - start,
                      **planned_memory(compiled), **count(hlo_text)})
         if args.save_hlo:
             Path(args.save_hlo).mkdir(parents=True, exist_ok=True)
-            (Path(args.save_hlo) / f"{variant}_{args.stage}_b{batch}_{layers}_{remat}.hlo").write_text(hlo_text)
+            name = f"{variant}_{args.stage}_b{batch}_{layers}_{remat}_{attention}.hlo"
+            (Path(args.save_hlo) / name).write_text(hlo_text)
         print(json.dumps(rows[-1]), flush=True)
     parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
     print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations and planned peak memory per "
           "training step")
-    print(f"{'variant':8} {'stage':>10} {'batch':>5} {'layers':>8} {'remat':>16} {'peak GiB':>8} {'operations':>10} "
-          + " ".join(f"{p:>9}" for p in parts))
+    print(f"{'variant':8} {'stage':>10} {'batch':>5} {'layers':>8} {'remat':>16} {'attention':>9} {'peak GiB':>8} "
+          f"{'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
     for r in rows:
         print(f"{r['variant']:8} {r['stage']:>10} {r['per_device_batch']:5d} {r['layers']:>8} {r['remat'][:16]:>16} "
-              f"{r['peak_memory_gib']:8.2f} {r['operations']:10d} "
+              f"{r['attention']:>9} {r['peak_memory_gib']:8.2f} {r['operations']:10d} "
               + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
     write_result(rows, device, args.out)
 

@@ -377,7 +377,8 @@ def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_co
                        "scanned")
     assert result["target"] == "NVIDIA H100 80GB HBM3"
     unrolled, scanned = result["rows"]
-    assert [(r["layers"], r["per_device_batch"]) for r in result["rows"]] == [("unrolled", 2), ("scanned", 2)]
+    assert [(r["layers"], r["per_device_batch"], r["attention"]) for r in result["rows"]] == [
+        ("unrolled", 2, "xla"), ("scanned", 2, "xla")]
     for row in result["rows"]:
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert row["operations_by_kind"]["custom-call:__cublas$lt$matmul"] > 50  # forward and backward matmuls

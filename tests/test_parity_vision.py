@@ -342,3 +342,10 @@ def test_patch_embed_matches_torch_conv_on_a_non_square_image():
 def test_patch_embed_rejects_an_image_that_is_not_whole_patches():
     with pytest.raises(ValueError, match=r"image of 28x30 pixels: expected a multiple of the patch size 14"):
         PatchEmbed(WIDTH, PATCH).init(jax.random.key(0), jnp.zeros((1, 28, 30, 3)))
+
+
+def test_cudnn_attention_pads_odd_token_counts_at_any_batch():
+    """Differentiated, cuDNN's attention takes even sequence lengths only, so DINOv2's 261 tokens run padded to
+    264 with cuDNN even at batch 8, where 8 x 261 rows need no padding for cuBLAS; SigLIP's 256 stay."""
+    assert padded_token_count(8, 261) == 261 and padded_token_count(1, 261) == 264
+    assert padded_token_count(8, 261, "cudnn") == 264 and padded_token_count(8, 256, "cudnn") == 256

@@ -15,12 +15,16 @@ from cronus_jax.model.layers import (Dtype, LayerScale, Mlp, MultiHeadAttention,
                                      rematerialized, run_layers)
 
 
-def padded_token_count(images: int, tokens: int) -> int:
+def padded_token_count(images: int, tokens: int, attention_impl: str = "xla") -> int:
     """The token count a ViT's blocks run on: `tokens`, or the next multiple of 8 where images x tokens rows are
     not one. cuBLAS takes bf16 matmuls in row multiples of 8; on DINOv2's 261 tokens at batch 1, compiled for
     an H100, XLA pads each of a block's four matmul inputs in a kernel of its own (bench/gpu_compile.py).
-    Training batches are multiples of 8 already."""
-    return tokens if images * tokens % 8 == 0 else -(-tokens // 8) * 8
+    Training batches are multiples of 8 already. With cuDNN's attention an odd count is always padded: jax
+    differentiates it only for even sequence lengths ("Unsupported sequence length Q 261, KV 261", jax 0.10.2,
+    compiling DINOv2's training step for an H100), as it passes the kernel a bias placeholder."""
+    if images * tokens % 8 == 0 and not (attention_impl == "cudnn" and tokens % 2):
+        return tokens
+    return -(-tokens // 8) * 8
 
 
 class ViTBlock(nn.Module):
@@ -133,7 +137,7 @@ class ViT(nn.Module):
             x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
 
         tokens = x.shape[1]
-        padded = padded_token_count(n, tokens)
+        padded = padded_token_count(n, tokens, self.attention_impl)
         x = jnp.pad(x, ((0, 0), (0, padded - tokens), (0, 0)))
         key_length = tokens if padded > tokens else None
 
@@ -147,7 +151,8 @@ class ViT(nn.Module):
         x = run_layers(blocks[split:], x, key_length, scan=scan)
         x = layer_norm(c.norm_eps, self.dtype, "norm")(x[:, :tokens])
         if c.attention_pool:
-            AttentionPool(c, self.dtype, self.attention_impl, name="attn_pool")(x)
+            # One query: nothing for cuDNN to fuse, and jax differentiates its attention for even lengths only.
+            AttentionPool(c, self.dtype, "xla", name="attn_pool")(x)
         return feature
 
 

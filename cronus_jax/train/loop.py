@@ -57,6 +57,7 @@ def plan(config: Any, devices=None) -> Plan:
         raise ConfigError(f"train.steps={steps} must be >= 1.")
     if config.train.precision not in PRECISIONS:
         raise ConfigError(f"train.precision={config.train.precision!r}; expected one of {tuple(PRECISIONS)}.")
+    platform = (jax.devices() if devices is None else devices)[0].platform  # the step's devices, not the default
     devices, processes = jax.device_count() if devices is None else len(devices), jax.process_count()
     if batch < 1 or batch % devices:
         raise ConfigError(f"data.batch_size={batch} must be a positive multiple of the {devices} devices.")
@@ -64,7 +65,7 @@ def plan(config: Any, devices=None) -> Plan:
         raise ConfigError(f"train.attention={config.train.attention!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
     if config.train.remat_policy not in REMAT_POLICIES:
         raise ConfigError(f"train.remat_policy={config.train.remat_policy!r}; expected one of {REMAT_POLICIES}.")
-    if config.train.attention == "cudnn" and (jax.default_backend() != "gpu" or config.train.precision == "float32"):
+    if config.train.attention == "cudnn" and (platform != "gpu" or config.train.precision == "float32"):
         raise ConfigError("train.attention='cudnn' needs an NVIDIA GPU and train.precision=bfloat16; use 'xla'.")
     for key in ("log_every", "checkpoint_every", "keep_last"):
         if int(config.train[key]) < 1:
