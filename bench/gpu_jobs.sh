@@ -56,8 +56,14 @@ job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --s
 # the step did not compile in 235 s).
 job train_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 32 --out {out}"
-job train_cudnn 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 --attention cudnn \
+# The H200 profile of train_post_fit (2026-12-21) had the card idle 14% of the step, and one CUDA graph of 2,256
+# kernels beside ~9,000 launched one by one: command buffers over every kind XLA can capture.
+job train_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 \
 --profile 2 --out {out}"
+# cuDNN's fused attention keeps no probabilities for the backward pass: compiled for an H100 on the CPU, batches 48 and
+# 64 plan 59.4 and 61.0 GiB (XLA's attention: 64.2 at 48, 77.2 at 64), and 10,027 kernels at 48 against 12,370.
+job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 48 64 \
+--attention cudnn --profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 # inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)
