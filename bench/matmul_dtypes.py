@@ -86,7 +86,7 @@ def step_jaxpr(variant: str, stage: str, batch: int, scan_layers: bool, precisio
     config.train.precision = precision
     s, params, state, data = abstract_step(config)
     closed = jax.make_jaxpr(s.step_fn)(state, data)
-    # jax has no public dead-code elimination for jaxprs; this is the pass its own lowering runs.
+    # jax has no public dead-code elimination for jaxprs, so its internal pass; XLA removes the same code.
     used, _ = partial_eval.dce_jaxpr(closed.jaxpr, [True] * len(closed.jaxpr.outvars))
     return jax_core.ClosedJaxpr(used, closed.consts), params, s.plan.model_config
 
