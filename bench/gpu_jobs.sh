@@ -52,6 +52,9 @@ job train_remat 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # Remat keeping the weight matmuls' outputs: less recomputation than full remat, for the batches it lets fit.
 job train_remat_dots 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --scan-layers --remat --remat-policy dots_with_no_batch_dims_saveable --profile 2 --out {out}"
 job train_pre_scan 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 8 16 --scan-layers --profile 2 --out {out}"
+# Stage 1 the same way: batch 64 plans 64.7 GiB with cuDNN's attention (79.5 with XLA's).
+job train_pre_cudnn 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 64 \
+--attention cudnn --profile 2 --out {out}"
 # GEMM autotuning back on with Triton's GEMMs still off, so only cuBLAS's algorithms are timed (with Triton's,
 # the step did not compile in 235 s).
 job train_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b --stage post_train \
