@@ -134,8 +134,7 @@ def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers
     """bench/train_step.py's training step (AdamW; each layer rematerialised keeping what `remat_policy` names, or
     no remat if None; the backbone's attention as `attention`) on one `device`, with Triton GEMMs off as the GPU
     jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
-    config = bench_config(variant, stage, batch, scan_layers, remat_policy)
-    config.train.attention = attention
+    config = bench_config(variant, stage, batch, scan_layers, remat_policy, attention)
     s = setup(config, devices=[device])
     params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
     placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731

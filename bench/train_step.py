@@ -54,15 +54,18 @@ def analytic_train_flops(params, config, stage: str, batch: int) -> float:
     return float(batch * (3 * frame + config.num_past_frames * frame + 3 * config.diffusion.repeated_steps * head))
 
 
-def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_policy: str | None):
+def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_policy: str | None,
+                 attention: str = "xla"):
     """The training config this bench and the counting benches run: `batch` samples in all, each layer
-    rematerialised keeping what `remat_policy` names, or no remat if it is None."""
+    rematerialised keeping what `remat_policy` names, or no remat if it is None, the backbone's attention as
+    `attention`."""
     config = base_config(stage, variant)
     if stage == "pretrain":
         config.model.num_past_frames = 0
     config.data.batch_size = batch
     config.train.scan_layers = scan_layers
     config.train.remat = remat_policy is not None
+    config.train.attention = attention
     config.train.remat_policy = remat_policy or config.train.remat_policy
     return config
 
@@ -113,8 +116,7 @@ def main() -> None:
     rows = []
     for batch in args.batches:
         config = bench_config(args.variant, args.stage, batch * jax.device_count(), args.scan_layers,
-                              args.remat_policy if args.remat else None)
-        config.train.attention = args.attention
+                              args.remat_policy if args.remat else None, args.attention)
         if args.depth is not None:
             for stack in ("siglip", "dino", "llm", "decoder"):
                 config.model[stack].depth = args.depth
