@@ -53,7 +53,8 @@ flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execut
 flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
 flags.DEFINE_enum("dit_kernels", "reduce", list(DIT_KERNELS),
                   "the DiT attentions as XLA's matmuls, XLA's fused products and sums, or Pallas kernels (GPU)")
-flags.DEFINE_enum("attention", "xla", ["xla", "cudnn"], "the backbone's attention: XLA's or cuDNN's (GPU)")
+flags.DEFINE_enum("attention", "auto", ["auto", "xla", "cudnn"],
+                  "the backbone's attention: XLA's, cuDNN's (NVIDIA GPUs), or auto (cuDNN's on an NVIDIA GPU)")
 flags.DEFINE_enum("gemms", "cublaslt", ["xla", "cublaslt"], "the matmuls as cuBLASLt calls or XLA's Triton GEMMs (GPU)")
 flags.DEFINE_enum("graphs", "serial", ["serial", "concurrent"],
                   "CUDA-graph kernels one after another, or ordered only by the buffers they share (GPU)")

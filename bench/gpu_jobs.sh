@@ -67,6 +67,9 @@ job train_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen0
 # 64 plan 59.4 and 61.0 GiB (XLA's attention: 64.2 at 48, 77.2 at 64), and 10,027 kernels at 48 against 12,370.
 job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 48 64 \
 --attention cudnn --profile 2 --out {out}"
+# cuDNN's attention at batch 64 (0.572 s on an H200, 2026-12-21, 4% idle) with command buffers over every kind.
+job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
+--batches 64 --attention cudnn --profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 # inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)

@@ -23,7 +23,7 @@ from cronus_jax import actions as act
 from cronus_jax import text
 from cronus_jax.model import cronus
 from cronus_jax.model.config import DIT_KERNELS, ConfigError, CronusConfig
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS
+from cronus_jax.model.layers import ATTENTION_CHOICES, resolve_attention
 from cronus_jax.weights import store
 
 PROMPT_BUCKET = 32  # prompts are padded to a multiple of this, so few programs are compiled
@@ -61,14 +61,16 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     return options
 
 
-def check_attention(attention: str) -> None:
-    """A policy's backbone attention must be one of ATTENTION_IMPLEMENTATIONS, and cuDNN's only where this
-    process runs on a GPU: elsewhere it would fail at compile time with a lowering error that names neither."""
-    if attention not in ATTENTION_IMPLEMENTATIONS:
-        raise ConfigError(f"attention={attention!r}; expected one of {', '.join(ATTENTION_IMPLEMENTATIONS)}.")
+def policy_attention(attention: str, dtype: Any) -> str:
+    """The implementation a policy's backbone attention (one of ATTENTION_CHOICES) runs as on this process's
+    default device. cuDNN's, named, only where that is a GPU: elsewhere it would fail at compile time with a
+    lowering error that names neither."""
+    if attention not in ATTENTION_CHOICES:
+        raise ConfigError(f"attention={attention!r}; expected one of {', '.join(ATTENTION_CHOICES)}.")
     if attention == "cudnn" and jax.default_backend() != "gpu":
         raise ConfigError(f"attention='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
-                          f"{jax.default_backend()}, so use attention='xla'.")
+                          f"{jax.default_backend()}, so use attention='xla' or 'auto'.")
+    return resolve_attention(attention, jax.devices()[0], dtype)
 
 
 @functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
@@ -219,8 +221,9 @@ class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
-    `attention`: the backbone's attention, "xla" or "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
-    as fast as XLA's at batch 1, 20% faster at batch 64). The defaults ("reduce" DiT, cuBLASLt, serial graphs, separate
+    `attention`: the backbone's attention, "xla", "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
+    as fast as XLA's at batch 1, 20% faster at batch 64) or "auto" (cuDNN's on an NVIDIA GPU in bf16, else XLA's;
+    `self.attention` is the one chosen). The defaults ("reduce" DiT, cuBLASLt, serial graphs, separate
     dots) were the fastest qwen05b step measured on an H100: 10.7 ms against 12.2 ms for XLA's (BENCHMARKS.md).
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
@@ -228,15 +231,15 @@ class Policy:
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "reduce", attention: str = "xla",
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "reduce", attention: str = "auto",
                  gemms: str = "cublaslt", graphs: str = "serial"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
-        check_attention(attention)
-        self.model = cronus.CronusVLA(config, dtype, attention_impl=attention, dit_kernels=dit_kernels,
+        self.attention = policy_attention(attention, dtype)
+        self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cronus.inference_params(params))
         self.rng = jax.random.key(seed)

@@ -168,8 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dit_kernels", default="reduce",
                         help="'reduce' (fused products and sums: fewer GPU kernels), 'xla' (batched matmuls), or "
                              "'pallas' (Pallas kernels, NVIDIA GPUs): how the DiT's attentions compile")
-    parser.add_argument("--attention", default="xla",
-                        help="'xla', or 'cudnn': the backbone's attention as cuDNN's fused kernel (NVIDIA GPUs)")
+    parser.add_argument("--attention", default="auto",
+                        help="the backbone's attention: 'xla', 'cudnn' (cuDNN's fused kernel, NVIDIA GPUs), or 'auto' "
+                             "(cuDNN's on an NVIDIA GPU, else XLA's)")
     parser.add_argument("--gemms", default="cublaslt",
                         help="'cublaslt' (every matmul a cuBLASLt call with its epilogue), or 'xla' (Triton GEMMs); "
                              "NVIDIA GPUs, no effect elsewhere")

@@ -360,6 +360,27 @@ def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, pa
     assert float(jnp.max(jnp.abs(full[:, span:] - partial[:, span:]))) > 1e-5  # the two rules do differ
 
 
+def test_auto_attention_is_cudnn_only_on_an_nvidia_gpu_in_half_precision():
+    """`resolve_attention("auto", ...)` picks cuDNN's kernel by the device's platform and kind and the model's
+    dtype alone (jax cannot make a GPU device here, so the two attributes it reads stand in for one)."""
+    from types import SimpleNamespace
+
+    from cronus_jax.model.layers import resolve_attention
+
+    h100 = SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
+    mi300 = SimpleNamespace(platform="gpu", device_kind="AMD Instinct MI300X")
+    cpu = jax.devices("cpu")[0]
+    assert resolve_attention("auto", h100, jnp.bfloat16) == "cudnn"
+    assert resolve_attention("auto", h100, jnp.float16) == "cudnn"
+    assert resolve_attention("auto", h100, jnp.float32) == "xla"  # cuDNN's fused kernel is half precision only
+    assert resolve_attention("auto", mi300, jnp.bfloat16) == "xla"
+    assert resolve_attention("auto", cpu, jnp.bfloat16) == "xla"
+    assert resolve_attention("xla", h100, jnp.bfloat16) == "xla"  # a named implementation is kept
+    assert resolve_attention("cudnn", cpu, jnp.bfloat16) == "cudnn"  # (and refused by its callers off a GPU)
+    with pytest.raises(ValueError, match=r"attention 'flash'; expected one of \('auto', 'xla', 'cudnn'\)"):
+        resolve_attention("flash", cpu, jnp.bfloat16)
+
+
 def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
     """cuDNN refuses a key-padding mask of shape (B, 1, 1, S) ("Bias must have same seq length as QKV",
     H100): `layers.attention` hands it one broadcast to (B, 1, T, S), which masks exactly the same keys.

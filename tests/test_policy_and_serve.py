@@ -141,11 +141,11 @@ def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
     assert main(["--bundle", str(bundle), "--graphs", "parallel"]) == 2
     assert capsys.readouterr().err == "error: graphs='parallel'; expected one of serial, concurrent.\n"
     assert main(["--bundle", str(bundle), "--attention", "flash"]) == 2
-    assert capsys.readouterr().err == "error: attention='flash'; expected one of xla, cudnn.\n"
+    assert capsys.readouterr().err == "error: attention='flash'; expected one of auto, xla, cudnn.\n"
     if jax.default_backend() != "gpu":  # cuDNN's attention would otherwise fail at compile, naming no flag
         assert main(["--bundle", str(bundle), "--attention", "cudnn"]) == 2
         assert capsys.readouterr().err == ("error: attention='cudnn' needs an NVIDIA GPU (cuDNN); this process "
-                                           f"runs on {jax.default_backend()}, so use attention='xla'.\n")
+                                           f"runs on {jax.default_backend()}, so use attention='xla' or 'auto'.\n")
 
 
 def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):

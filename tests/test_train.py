@@ -151,7 +151,7 @@ def test_sigterm_saves_a_restorable_checkpoint(tmp_path):
     (lambda c: c.update(stage="stage3"), r"stage='stage3'; expected one of"),
     (lambda c: c.data.update(batch_size=0), r"data.batch_size=0 must be a positive multiple"),
     (lambda c: c.train.update(precision="fp8"), r"train.precision='fp8'; expected one of"),
-    (lambda c: c.train.update(attention="flash"), r"train.attention='flash'; expected one of \('xla', 'cudnn'\)"),
+    (lambda c: c.train.update(attention="flash"), r"train.attention='flash'; expected one of \('auto', 'xla', 'cudnn'\)"),
     (lambda c: c.train.update(remat_policy="everything"),
      r"train.remat_policy='everything'; expected one of \('nothing_saveable'"),
     (lambda c: c.train.update(attention="cudnn"), r"train.attention='cudnn' needs an NVIDIA GPU"),
@@ -164,6 +164,15 @@ def test_config_errors_are_reported_before_compiling(edit, message):
     edit(config)
     with pytest.raises(ConfigError, match=message):
         plan(config)
+
+
+def test_auto_attention_plans_the_implementation_of_the_steps_devices():
+    """train.attention defaults to "auto"; the plan resolves it for the devices the step will span, and
+    setup's model is built with the resolved one."""
+    config = _config()
+    assert config.train.attention == "auto"
+    assert plan(config).attention == "xla"  # CPU devices
+    assert setup(config).model.attention_impl == "xla"
 
 
 def test_train_cli_reports_a_bad_value_in_one_line(tmp_path):

@@ -66,7 +66,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.train.remat_policy = "nothing_saveable"
     # Each layer stack as one lax.scan: the same parameters and results, one layer per stack in the program.
     c.train.scan_layers = False
-    c.train.attention = "xla"  # or "cudnn": cuDNN's fused attention in the backbone, on NVIDIA GPUs (bf16)
+    # The backbone's attention: "auto" (cuDNN's fused kernel on an NVIDIA GPU in bf16, else XLA's), "xla" or "cudnn".
+    c.train.attention = "auto"
     c.train.log_every = 10
     c.train.checkpoint_every = 1000
     c.train.keep_last = 3

@@ -19,7 +19,7 @@ import numpy as np
 
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES
+from cronus_jax.model.layers import ATTENTION_CHOICES, REMAT_POLICIES, resolve_attention
 from cronus_jax.train import checkpoint, optim, sharding
 from cronus_jax.train.state import STAGES, TrainState, init_state, train_step
 
@@ -45,6 +45,7 @@ class Plan:
     batch_size: int
     local_batch: int
     dtype: Any
+    attention: str  # the backbone's: train.attention with "auto" resolved for the step's devices
 
 
 def plan(config: Any, devices=None) -> Plan:
@@ -57,16 +58,17 @@ def plan(config: Any, devices=None) -> Plan:
         raise ConfigError(f"train.steps={steps} must be >= 1.")
     if config.train.precision not in PRECISIONS:
         raise ConfigError(f"train.precision={config.train.precision!r}; expected one of {tuple(PRECISIONS)}.")
-    platform = (jax.devices() if devices is None else devices)[0].platform  # the step's devices, not the default
+    first_device = (jax.devices() if devices is None else devices)[0]  # the step's devices, not the default backend
     devices, processes = jax.device_count() if devices is None else len(devices), jax.process_count()
     if batch < 1 or batch % devices:
         raise ConfigError(f"data.batch_size={batch} must be a positive multiple of the {devices} devices.")
-    if config.train.attention not in ATTENTION_IMPLEMENTATIONS:
-        raise ConfigError(f"train.attention={config.train.attention!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+    if config.train.attention not in ATTENTION_CHOICES:
+        raise ConfigError(f"train.attention={config.train.attention!r}; expected one of {ATTENTION_CHOICES}.")
     if config.train.remat_policy not in REMAT_POLICIES:
         raise ConfigError(f"train.remat_policy={config.train.remat_policy!r}; expected one of {REMAT_POLICIES}.")
-    if config.train.attention == "cudnn" and (platform != "gpu" or config.train.precision == "float32"):
+    if config.train.attention == "cudnn" and (first_device.platform != "gpu" or config.train.precision == "float32"):
         raise ConfigError("train.attention='cudnn' needs an NVIDIA GPU and train.precision=bfloat16; use 'xla'.")
+    dtype = PRECISIONS[config.train.precision]
     for key in ("log_every", "checkpoint_every", "keep_last"):
         if int(config.train[key]) < 1:
             raise ConfigError(f"train.{key}={config.train[key]} must be >= 1.")
@@ -76,7 +78,8 @@ def plan(config: Any, devices=None) -> Plan:
     if config.init.checkpoint and not Path(config.init.checkpoint).exists():
         raise ConfigError(f"init.checkpoint={config.init.checkpoint!r} does not exist; expected a training "
                           "workdir or a converted-weights directory.")
-    return Plan(config.stage, model_config, steps, batch, batch // processes, PRECISIONS[config.train.precision])
+    return Plan(config.stage, model_config, steps, batch, batch // processes, dtype,
+                resolve_attention(config.train.attention, first_device, dtype))
 
 
 DATA_SOURCES = ("sim", "synthetic", "rlds")
@@ -199,7 +202,7 @@ def setup(config: Any, devices=None) -> Setup:
     p = plan(config, devices)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
     model = cronus.CronusVLA(p.model_config, p.dtype, remat=config.train.remat_policy if config.train.remat else False,
-                             attention_impl=config.train.attention, scan_layers=bool(config.train.scan_layers))
+                             attention_impl=p.attention, scan_layers=bool(config.train.scan_layers))
     tx, schedule = optim.make_optimizer(config.optim, p.steps, cronus.abstract_params(model))
     ema_decay = config.optim.ema_decay
     make_state = functools.partial(init_state, model, tx, int(config.seed), ema_decay is not None)
