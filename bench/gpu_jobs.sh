@@ -70,6 +70,10 @@ job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # cuDNN's attention at batch 64 (0.572 s on an H200, 2026-12-21, 4% idle) with command buffers over every kind.
 job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 64 --attention cudnn --profile 2 --out {out}"
+# The same with command buffers off, so the profile splits by model part the 398 ms that one command buffer of 2,404
+# kernels took (the profiler reports a command buffer as one op).
+job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench/train_step.py --variant qwen05b \
+--stage post_train --batches 64 --attention cudnn --profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 # inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)
@@ -125,6 +129,10 @@ job inf_qwen_levers 230 "" "bench/inference.py --variants qwen05b --batches 1 --
 # ... and llama7b's, whose merged q/k/v copies were 3.0 GiB a step.
 job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --layout inference stored --dots separate merged --out {out}"
+# Policy's defaults (auto attention: cuDNN's on the GPU) at batches 1, 8 and 64; run `inf_batches torch_inf` in one
+# call for the PyTorch rows beside them.
+job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --dit-kernels reduce --attention cudnn \
+--gemms cublaslt --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
