@@ -25,10 +25,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import random_params  # noqa: E402
 from sim import finish, reading_expert, time_rollout  # noqa: E402
 
+from cronus_jax.model.layers import ATTENTION_CHOICES  # noqa: E402
+
 TRIAL_STEPS = 60
 
 
-def learned(env, variant: str):
+def learned(env, variant: str, attention: str):
+    """(the rollout policy of `variant` with random weights, the backbone attention it resolved `attention` to)"""
     from cronus_jax import text
     from cronus_jax.evaluation import policy_loop
     from cronus_jax.model import cronus
@@ -39,8 +42,8 @@ def learned(env, variant: str):
     config = CronusConfig.from_dict(model_preset(variant))
     dtype = jnp.float32 if variant == "tiny" else jnp.bfloat16
     params = random_params(cronus.CronusVLA(config, dtype), dtype)
-    policy = Policy(config, params, text.ByteTokenizer(), "bytes", None, dtype=dtype)
-    return policy_loop.learned_policy(policy, env)
+    policy = Policy(config, params, text.ByteTokenizer(), "bytes", None, dtype=dtype, attention=attention)
+    return policy_loop.learned_policy(policy, env), policy.attention
 
 
 def main() -> None:
@@ -57,21 +60,27 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--disturbance", default="gaussian_noise:1:1", help="'<type>:<ratio>' for every trial, or 'clean'")
     p.add_argument("--policies", default="expert,learned")
+    p.add_argument("--attention", default="auto", choices=ATTENTION_CHOICES,
+                   help="the learned policy's backbone attention (auto: cuDNN's on an NVIDIA GPU, else XLA's)")
     p.add_argument("--out", "--json", dest="out", default=None, help="also write the rows to this JSON file")
     a = p.parse_args()
     image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
     setting = robustness.parse_settings(a.disturbance)[0]
-    # (policy, what to record); the network itself reads the frames it is given.
-    policies = {"expert": lambda: reading_expert(env, disturb=True), "learned": lambda: (learned(env, a.variant), ())}
+    def learned_entry():
+        policy, attention = learned(env, a.variant, a.attention)
+        return policy, (), attention
+
+    # (policy, what to record, its backbone attention); the network itself reads the frames it is given.
+    policies = {"expert": lambda: (*reading_expert(env, disturb=True), None), "learned": learned_entry}
     rows = []
     for name in a.policies.split(","):
-        policy, record = policies[name]()
+        policy, record, attention = policies[name]()
         for b in (int(x) for x in a.batches.split(",")):
             trials = [robustness.Trial("carrot_on_plate", setting, e) for e in range(b)]
             extra = {"disturbance": robustness.trial_configs(trials)}
             row = {"policy": name, "variant": a.variant if name == "learned" else None, "disturbance": setting.name,
-                   "image_size": image_size,
+                   "image_size": image_size, "attention": attention,
                    **time_rollout(env, policy, b, a.steps, a.repeats, extra, record)}
             row["trials_per_min"] = 60 * row["env_steps_per_s"] / TRIAL_STEPS
             rows.append(row)

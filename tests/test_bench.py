@@ -579,6 +579,7 @@ def test_eval_bench_times_the_policy_in_the_loop():
     (row,) = result["rows"]
     assert (row["policy"], row["variant"], row["batch"], row["steps"]) == ("learned", "tiny", 2, 2)
     assert row["disturbance"] == "gaussian_noise@1:1" and row["image_size"] == 224
+    assert row["attention"] == "xla"  # "auto" on the CPU
     assert all(_positive(row[k]) for k in ("median_s", "env_steps_per_s", "physics_steps_per_s", "trials_per_min"))
     assert row["env_steps_per_s"] == pytest.approx(2 * 2 / row["median_s"])
     assert row["frames_kept"] is True  # the compiled rollout holds the rendered frames
