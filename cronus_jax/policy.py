@@ -61,7 +61,7 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     return options
 
 
-def policy_attention(attention: str, dtype: Any) -> str:
+def policy_attention(attention: str, dtype: Any, head_dims: Sequence[int]) -> str:
     """The implementation a policy's backbone attention (one of ATTENTION_CHOICES) runs as on this process's
     default device. cuDNN's, named, only where that is a GPU: elsewhere it would fail at compile time with a
     lowering error that names neither."""
@@ -70,7 +70,7 @@ def policy_attention(attention: str, dtype: Any) -> str:
     if attention == "cudnn" and jax.default_backend() != "gpu":
         raise ConfigError(f"attention='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
                           f"{jax.default_backend()}, so use attention='xla' or 'auto'.")
-    return resolve_attention(attention, jax.devices()[0], dtype)
+    return resolve_attention(attention, jax.devices()[0], dtype, head_dims)
 
 
 @functools.partial(jax.jit, static_argnums=1)  # one compiled program per frame shape, not op-by-op dispatch
@@ -238,7 +238,7 @@ class Policy:
         self.horizon = settings.horizon or 7
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
-        self.attention = policy_attention(attention, dtype)
+        self.attention = policy_attention(attention, dtype, config.backbone_head_dims)
         self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)
         self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cronus.inference_params(params))

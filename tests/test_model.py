@@ -362,10 +362,13 @@ def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, pa
 
 def test_auto_attention_is_cudnn_only_on_an_nvidia_gpu_in_half_precision():
     """`resolve_attention("auto", ...)` picks cuDNN's kernel by the device's platform and kind and the model's
-    dtype alone (jax cannot make a GPU device here, so the two attributes it reads stand in for one)."""
+    dtype and the model's head dimensions alone (jax cannot make a GPU device here, so the two attributes it reads
+    stand in for one)."""
     from types import SimpleNamespace
 
+    from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.layers import resolve_attention
+    from cronus_jax.model.presets import model_preset
 
     h100 = SimpleNamespace(platform="gpu", device_kind="NVIDIA H100 80GB HBM3")
     mi300 = SimpleNamespace(platform="gpu", device_kind="AMD Instinct MI300X")
@@ -374,6 +377,11 @@ def test_auto_attention_is_cudnn_only_on_an_nvidia_gpu_in_half_precision():
     assert resolve_attention("auto", h100, jnp.float16) == "cudnn"
     assert resolve_attention("auto", h100, jnp.float32) == "xla"  # cuDNN's fused kernel is half precision only
     assert resolve_attention("auto", mi300, jnp.bfloat16) == "xla"
+    qwen05b_heads = CronusConfig.from_dict(model_preset("qwen05b")).backbone_head_dims
+    assert qwen05b_heads == (72, 64, 64)
+    assert resolve_attention("auto", h100, jnp.bfloat16, qwen05b_heads) == "cudnn"
+    assert resolve_attention("auto", h100, jnp.bfloat16, (72, 64, 12)) == "xla"  # cuDNN takes multiples of 8
+    assert resolve_attention("auto", h100, jnp.bfloat16, (72, 64, 256)) == "xla"  # and at most 128 on every card
     assert resolve_attention("auto", cpu, jnp.bfloat16) == "xla"
     assert resolve_attention("xla", h100, jnp.bfloat16) == "xla"  # a named implementation is kept
     assert resolve_attention("cudnn", cpu, jnp.bfloat16) == "cudnn"  # (and refused by its callers off a GPU)

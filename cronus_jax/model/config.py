@@ -182,6 +182,11 @@ class CronusConfig:
         return self.num_past_frames + self.num_div_chunks
 
     @property
+    def backbone_head_dims(self) -> tuple[int, ...]:
+        """The head dimensions of SigLIP's, DINOv2's and the LLM's attentions (cuDNN's fused kernel limits them)."""
+        return self.siglip.width // self.siglip.heads, self.dino.width // self.dino.heads, self.llm.head_dim
+
+    @property
     def action_token_end(self) -> int:
         return self.llm.vocab_size if self.action_vocab_end is None else self.action_vocab_end
 

@@ -20,19 +20,21 @@ ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
 ATTENTION_CHOICES = ("auto",) + ATTENTION_IMPLEMENTATIONS
 
 
-def resolve_attention(choice: str, device: jax.Device, dtype: Any) -> str:
+def resolve_attention(choice: str, device: jax.Device, dtype: Any, head_dims: Sequence[int] = ()) -> str:
     """The backbone attention `choice` ("auto" or one of ATTENTION_IMPLEMENTATIONS) names for a model computing
-    in `dtype` on `device`. "auto" is cuDNN's fused kernel on an NVIDIA GPU in bf16/fp16, XLA's elsewhere: on an
-    H200 it ran qwen05b post-training at batch 64 at 1.39x the samples/s of XLA's attention at 32, the largest
-    batch XLA's fits without remat, and inference at batch 8 and 64 14-20% faster on an H100 (BENCHMARKS.md).
-    A named implementation is returned as it is (the caller checks that it can run)."""
+    in `dtype` on `device` with attention heads of `head_dims`. "auto" is cuDNN's fused kernel on an NVIDIA GPU in
+    bf16/fp16 where every head dimension is one it takes on any card (a multiple of 8, at most 128), and XLA's
+    elsewhere: on an H200 cuDNN's ran qwen05b post-training at batch 64 at 1.39x the samples/s of XLA's attention
+    at 32, the largest batch XLA's fits without remat, and on an H100 inference at batch 8 and 64 14-20% faster
+    (BENCHMARKS.md). A named implementation is returned as it is (the caller checks that it can run)."""
     if choice not in ATTENTION_CHOICES:
         raise ValueError(f"attention {choice!r}; expected one of {ATTENTION_CHOICES}.")
     if choice != "auto":
         return choice
     nvidia = device.platform == "gpu" and device.device_kind.upper().startswith("NVIDIA")
     half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
-    return "cudnn" if nvidia and half else "xla"
+    heads_fit = all(d % 8 == 0 and d <= 128 for d in head_dims)
+    return "cudnn" if nvidia and half and heads_fit else "xla"
 
 # What a rematerialised layer keeps for the backward pass, as names in `jax.checkpoint_policies`:
 # "nothing_saveable" (what `remat=True` means) recomputes the whole layer; "dots_with_no_batch_dims_saveable"

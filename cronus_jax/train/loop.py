@@ -79,7 +79,8 @@ def plan(config: Any, devices=None) -> Plan:
         raise ConfigError(f"init.checkpoint={config.init.checkpoint!r} does not exist; expected a training "
                           "workdir or a converted-weights directory.")
     return Plan(config.stage, model_config, steps, batch, batch // processes, dtype,
-                resolve_attention(config.train.attention, first_device, dtype))
+                resolve_attention(config.train.attention, first_device, dtype,
+                                  model_config.backbone_head_dims))
 
 
 DATA_SOURCES = ("sim", "synthetic", "rlds")
