@@ -3,6 +3,7 @@ its last line, one strict JSON object whose rows carry the measured fields."""
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -389,6 +390,39 @@ def test_gpu_compile_counts_the_training_steps_kernels_and_the_scans_residual_co
     assert scanned["operations"] > 1.5 * unrolled["operations"]
     for part in ("dino", "siglip", "llm", "dit"):
         assert scanned["operations_by_part"][part] > unrolled["operations_by_part"][part] > 0
+
+
+def test_cudnn_training_step_compiles_for_an_h100_with_an_odd_llm_sequence(monkeypatch):
+    """The post-training step with `train.attention="cudnn"` (what "auto" picks on an NVIDIA GPU), compiled for an
+    H100 on this CPU through jax's own cuDNN checks: a 33-token prompt makes the LLM's sequence 289 tokens, which
+    jax refuses to differentiate through cuDNN's masked attention ("Unsupported sequence length Q 289, KV 289")
+    unless `CausalLM` pads it; the ViTs' 256 tokens are padded by `padded_token_count` as well."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import gpu_compile
+    import jax
+    import train_step
+
+    from cronus_jax.model import cronus
+    from cronus_jax.train.loop import setup
+
+    monkeypatch.setattr(train_step, "TEXT_TOKENS", 33)
+    device = gpu_compile.compile_only_gpu()
+    config = train_step.bench_config("tiny", "post_train", 2, False, None, "cudnn")
+    config.train.precision = "bfloat16"  # tiny trains in float32, which cuDNN's kernel does not take
+    s = setup(config, devices=[device])
+    assert s.model.attention_impl == "cudnn"
+    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
+    placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
+    state = jax.tree_util.tree_map(placed, jax.eval_shape(s.make_state, params), s.state_shardings)
+    batch = gpu_compile.abstract_on(jax.eval_shape(
+        lambda: train_step.synthetic_batch("post_train", s.plan.model_config, 2)), device)
+    assert batch.token_ids.shape == (2, 33)
+    text = s.step_fn.trace(state, batch).lower().compile({"xla_gpu_enable_triton_gemm": False}).as_text()
+    calls = collections.Counter(re.findall(r'custom_call_target="__cudnn\$fmha(\w+)"', text))
+    # The LLM's masked attention (a bias to cuDNN) over the current and the past frames, and its gradient for the
+    # current one, in each of tiny's 2 layers; the ViTs' unmasked attention likewise, forward and backward.
+    assert calls["ScaleBiasSoftmax"] == 2 * 2 and calls["ScaleBiasSoftmaxBackward"] == 2
+    assert calls["Softmax"] >= 4 and calls["SoftmaxBackward"] >= 2
 
 
 def test_train_step_bench_reports_mfu():

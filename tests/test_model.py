@@ -389,6 +389,35 @@ def test_auto_attention_is_cudnn_only_on_an_nvidia_gpu_in_half_precision():
         resolve_attention("flash", cpu, jnp.bfloat16)
 
 
+def test_llm_with_cudnn_attention_pads_an_odd_sequence_to_an_even_one(tiny_config, monkeypatch):
+    """jax differentiates cuDNN's masked attention only over even sequence lengths, and an LLM sequence is 1 +
+    patches + prompt - 1 tokens, odd for an odd `data.prompt_length`: `CausalLM(attention_impl="cudnn")` hands
+    cuDNN one more, masked, token and drops its state, so every real token's state is XLA's. (cuDNN needs a GPU:
+    here its calls are recorded and run through XLA's kernel.)"""
+    lengths = []
+    xla_attention = jax.nn.dot_product_attention
+
+    def recording(q, k, v, *, implementation, **kwargs):
+        lengths.append((q.shape[1], k.shape[1], implementation))
+        return xla_attention(q, k, v, implementation="xla", **kwargs)
+
+    c = tiny_config.llm
+    embeds = jax.random.normal(jax.random.key(0), (2, 7, c.width))
+    mask = jnp.arange(7)[None, :] < jnp.asarray([7, 4])[:, None]
+    xla_lm, cudnn_lm = CausalLM(c), CausalLM(c, attention_impl="cudnn")
+    params = xla_lm.init(jax.random.key(1), embeds, mask)
+    expected = xla_lm.apply(params, embeds, mask)
+    monkeypatch.setattr(jax.nn, "dot_product_attention", recording)
+    hidden = cudnn_lm.apply(params, embeds, mask)
+    assert lengths == [(8, 8, "cudnn")] * c.depth
+    assert hidden.shape == expected.shape == (2, 7, c.width)
+    real = np.asarray(mask)
+    np.testing.assert_allclose(np.asarray(hidden)[real], np.asarray(expected)[real], rtol=1e-5, atol=1e-5)
+    lengths.clear()
+    cudnn_lm.apply(params, embeds[:, :6], mask[:, :6])  # an even sequence is left as it is
+    assert lengths == [(6, 6, "cudnn")] * c.depth
+
+
 def test_cudnn_attention_gets_a_mask_spanning_both_sequence_axes(monkeypatch):
     """cuDNN refuses a key-padding mask of shape (B, 1, 1, S) ("Bias must have same seq length as QKV",
     H100): `layers.attention` hands it one broadcast to (B, 1, T, S), which masks exactly the same keys.

@@ -116,11 +116,16 @@ class CausalLM(nn.Module):
         Positions count real tokens only, so right padding leaves every real token's state unchanged.
         """
         mask = mask.astype(bool)
+        length = embeds.shape[1]
+        if self.attention_impl == "cudnn" and length % 2:
+            # jax differentiates cuDNN's masked attention only over even lengths (the mask becomes a bias): one
+            # more padding token, whose state is dropped, rather than a step that fails to compile.
+            embeds, mask = jnp.pad(embeds, ((0, 0), (0, 1), (0, 0))), jnp.pad(mask, ((0, 0), (0, 1)))
         positions = jnp.maximum(jnp.cumsum(mask, axis=-1) - 1, 0)
         cos, sin = rotary_tables(positions, self.config.head_dim, self.config.rope_theta)
         x = embeds.astype(self.dtype)
         x = run_layers(self.layers, x, cos, sin, mask, scan=self.scan_layers and not self.is_initializing())
-        return self.norm(x)
+        return self.norm(x)[:, :length]
 
     def logits(self, hidden: jax.Array) -> jax.Array:
         if self.config.tie_embeddings:
