@@ -70,6 +70,10 @@ job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # cuDNN's attention at batch 64 (0.572 s on an H200, 2026-12-21, 4% idle) with command buffers over every kind.
 job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 64 --attention cudnn --profile 2 --out {out}"
+# The largest post-training batch on an H100 with cuDNN's attention (planned 61.0 GiB), no profile: JAX's side of the
+# comparison with torch_train_compile.
+job train_fit 200 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
+--attention cudnn --out {out}"
 # The same with command buffers off, so the profile splits by model part the 398 ms that one command buffer of 2,404
 # kernels took (the profiler reports a command buffer as one op).
 job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench/train_step.py --variant qwen05b \
@@ -137,9 +141,9 @@ job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 -
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
-# torch.compile alone at train_post_fit's batch. Its first step compiles: 199 s at batch 16 on an H100, more than 330 s
-# at batch 32 on an H200 (2026-12-21).
-job torch_train_compile 540 "" "bench/torch_baseline.py --train --train_batches 32 --modes compile --out {out}"
+# torch.compile alone at train_fit's batch, 64. Its first step compiled in 230 s on an H200 (2026-12-21); with
+# train_fit first, `train_fit torch_train_compile` is one call of about 450 s: both sides of #8's comparison.
+job torch_train_compile 420 "" "bench/torch_baseline.py --train --train_batches 64 --modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"
