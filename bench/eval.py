@@ -67,6 +67,7 @@ def main() -> None:
     image_size = CronusConfig.from_dict(model_preset(a.variant)).image_size
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=True, image_size=image_size)
     setting = robustness.parse_settings(a.disturbance)[0]
+
     def learned_entry():
         policy, attention = learned(env, a.variant, a.attention)
         return policy, (), attention

@@ -74,8 +74,8 @@ job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant
 # comparison with torch_train_compile.
 job train_fit 200 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --out {out}"
-# The same with command buffers off, so the profile splits by model part the 398 ms that one command buffer of 2,404
-# kernels took (the profiler reports a command buffer as one op).
+# The same with command buffers off, so the profile splits by model part the 398 ms of the 2,404 cuBLAS and cuDNN
+# calls a step (inside a CUDA graph a library kernel carries only the graph's name; XLA's fusions keep theirs).
 job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 64 --attention cudnn --profile 2 --out {out}"
 # Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
