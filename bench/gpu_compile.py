@@ -134,12 +134,17 @@ def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers
     """bench/train_step.py's training step (AdamW; each layer rematerialised keeping what `remat_policy` names, or
     no remat if None; the backbone's attention as `attention`) on one `device`, with Triton GEMMs off as the GPU
     jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
-    config = bench_config(variant, stage, batch, scan_layers, remat_policy, attention)
+    return compile_training_config(bench_config(variant, stage, batch, scan_layers, remat_policy, attention), device)
+
+
+def compile_training_config(config, device: jax.Device):
+    """The training step `config` sets up, on one `device`, on a synthetic batch of `config.data.batch_size`."""
     s = setup(config, devices=[device])
     params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
     placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
     state = jax.tree_util.tree_map(placed, jax.eval_shape(s.make_state, params), s.state_shardings)
-    data = abstract_on(jax.eval_shape(lambda: synthetic_batch(stage, s.plan.model_config, batch)), device)
+    batch = int(config.data.batch_size)
+    data = abstract_on(jax.eval_shape(lambda: synthetic_batch(config.stage, s.plan.model_config, batch)), device)
     return s.step_fn.trace(state, data).lower().compile({"xla_gpu_enable_triton_gemm": False})
 
 

@@ -402,22 +402,16 @@ def test_cudnn_training_step_compiles_for_an_h100_with_an_odd_llm_sequence(monke
     import jax
     import train_step
 
-    from cronus_jax.model import cronus
-    from cronus_jax.train.loop import setup
+    from cronus_jax.train.loop import plan
 
     monkeypatch.setattr(train_step, "TEXT_TOKENS", 33)
     device = gpu_compile.compile_only_gpu()
     config = train_step.bench_config("tiny", "post_train", 2, False, None, "cudnn")
     config.train.precision = "bfloat16"  # tiny trains in float32, which cuDNN's kernel does not take
-    s = setup(config, devices=[device])
-    assert s.model.attention_impl == "cudnn"
-    params = jax.eval_shape(lambda: cronus.init_params(s.model, jax.random.key(0)))
-    placed = lambda leaf, sharding: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding)  # noqa: E731
-    state = jax.tree_util.tree_map(placed, jax.eval_shape(s.make_state, params), s.state_shardings)
-    batch = gpu_compile.abstract_on(jax.eval_shape(
-        lambda: train_step.synthetic_batch("post_train", s.plan.model_config, 2)), device)
-    assert batch.token_ids.shape == (2, 33)
-    text = s.step_fn.trace(state, batch).lower().compile({"xla_gpu_enable_triton_gemm": False}).as_text()
+    model_config = plan(config, [device]).model_config
+    assert plan(config, [device]).attention == "cudnn"
+    assert jax.eval_shape(lambda: train_step.synthetic_batch("post_train", model_config, 2)).token_ids.shape == (2, 33)
+    text = gpu_compile.compile_training_config(config, device).as_text()
     calls = collections.Counter(re.findall(r'custom_call_target="__cudnn\$fmha(\w+)"', text))
     # The LLM's masked attention (a bias to cuDNN) over the current and the past frames, and its gradient for the
     # current one, in each of tiny's 2 layers; the ViTs' unmasked attention likewise, forward and backward.
