@@ -28,6 +28,9 @@ job eval        400 "" "bench/eval.py --variant qwen05b --policies expert,learne
 job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --steps 10 --repeats 2 --out {out}"
 # Both policies at batch 256 in one process: the learned row and its policy-free baseline side by side.
 job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 256 --steps 10 --repeats 2 --out {out}"
+# The learned policy in the loop at the issue's largest batch, with its policy-free baseline in the same process.
+job eval_1024   330 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 1024 --steps 10 --repeats 2 \
+--out {out}"
 job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
@@ -74,6 +77,10 @@ job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant
 # comparison with torch_train_compile.
 job train_fit 200 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --out {out}"
+# train_fit with every fused q/k/v projection one matmul sliced into three (the code before
+# layers.SPLIT_PROJECTION_ROWS): the baseline of the split projections, on the same machine.
+job train_fit_joined 200 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
+--attention cudnn --split-rows 1000000000 --out {out}"
 # The same with command buffers off, so the profile splits by model part the 398 ms of the 2,404 cuBLAS and cuDNN
 # calls a step (inside a CUDA graph a library kernel carries only the graph's name; XLA's fusions keep theirs).
 job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench/train_step.py --variant qwen05b \
@@ -137,6 +144,15 @@ job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --d
 # call for the PyTorch rows beside them.
 job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --out {out}"
+# Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
+# defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
+# buffers off, so that each cuBLAS and cuDNN call is named in the trace).
+job inf_b64_parts 240 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 64 --dit-kernels reduce --attention cudnn \
+--gemms cublaslt --parts --profile 3 --out {out}"
+# inf_batches with every fused q/k/v projection one matmul sliced into three (the code before
+# layers.SPLIT_PROJECTION_ROWS): `inf_batches inf_batches_joined` times the split projections against it.
+job inf_batches_joined 240 "" "bench/inference.py --variants qwen05b --batches 8 64 --dit-kernels reduce \
+--attention cudnn --gemms cublaslt --split-rows 1000000000 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 job torch_inf   240 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"

@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
-from cronus_jax.model import cronus  # noqa: E402
+from cronus_jax.model import cronus, layers  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
@@ -262,7 +262,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
                      "dit_kernels": dit_kernels, "gemms": gemms, "graphs": graphs, "dots": dots,
-                     "layout": layout,
+                     "layout": layout, "split_rows": layers.SPLIT_PROJECTION_ROWS,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(stored_params, config, batch),
@@ -307,9 +307,14 @@ def main() -> None:
                              "(policy.gpu_compiler_options)")
     parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
                         help="the parameters as Policy runs them (cronus.inference_params) or as stored")
+    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
+                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when a program is traced): "
+                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
+                             "weight's columns")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)

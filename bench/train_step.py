@@ -34,7 +34,7 @@ from inference import (compiled_memory_gib, device_ceilings, forward_flops, gib,
                        random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 
-from cronus_jax.model import cronus  # noqa: E402
+from cronus_jax.model import cronus, layers  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
@@ -107,10 +107,15 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=None,
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
+    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
+                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when the step is traced): "
+                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
+                             "weight's columns")
     parser.add_argument("--peak-tflops", type=float, default=None)
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     ceilings = device_ceilings()
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []
@@ -146,7 +151,7 @@ def main() -> None:
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
                "remat": args.remat, "remat_policy": args.remat_policy if args.remat else None,
-               "scan_layers": args.scan_layers, "depth": args.depth,
+               "scan_layers": args.scan_layers, "depth": args.depth, "split_rows": args.split_rows,
                "compile_s": compile_s, "median_s": median, "loss": float(holder["loss"]),
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],

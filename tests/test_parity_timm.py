@@ -25,6 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 from timm.layers import GELUTanh, resample_abs_pos_embed  # noqa: E402
 from timm.models.vision_transformer import VisionTransformer, checkpoint_filter_fn  # noqa: E402
 
+from cronus_jax.model import layers  # noqa: E402
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
 from cronus_jax.model.vision import ViT  # noqa: E402
 from cronus_jax.weights.files import read_state_dict  # noqa: E402
@@ -233,6 +234,23 @@ def test_dino_matches_timm(dino, pixels):
     # The prefix tokens matter: zeroing the registers changes the patch features.
     p = dict(params, reg_token=np.zeros_like(params["reg_token"]))
     assert np.max(np.abs(np.asarray(run_ours(DINO_CFG, p, jnp.asarray(pixels))[0]) - block)) > 1e-2
+
+
+def test_vits_match_timm_with_each_qkv_block_its_own_matmul(siglip, dino, pixels, monkeypatch):
+    """From `layers.SPLIT_PROJECTION_ROWS` rows on (here every input), q, k and v come from three matmuls over the
+    fused weight's column blocks instead of one matmul sliced in three: the same model, as timm computes it."""
+    def matmuls(cfg, params, split_rows):
+        monkeypatch.setattr(layers, "SPLIT_PROJECTION_ROWS", split_rows)
+        jax.clear_caches()  # the constant is read while tracing: no trace from before may be reused
+        return str(jax.make_jaxpr(lambda p, x: run_ours(cfg, p, x)[0])(params, jnp.asarray(pixels))).count("dot_general")
+
+    for (_, paths, (block, final, _)), cfg, name in ((siglip, SIGLIP_CFG, "siglip"), (dino, DINO_CFG, "dino")):
+        params = vit_params_from_timm(read_state_dict(paths["pt"]), cfg)
+        joined = matmuls(cfg, params, 10**9)
+        assert matmuls(cfg, params, 1) == joined + 2 * DEPTH  # three q/k/v matmuls a block; now split from 1 row
+        feat, normed, _ = run_ours(cfg, params, jnp.asarray(pixels))
+        _close(f"{name} block -2 patches, split projections", feat, block)
+        _close(f"{name} final norm, split projections", normed, final)
 
 
 def test_dino_with_prefix_position_rows_is_folded(pixels):

@@ -168,6 +168,32 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
     return tuple(jnp.split(kv.reshape(b, c, 2 * heads, double_width // (2 * heads)), 2, axis=2))
 
 
+# From this many rows (tokens x sequences) on, a fused q/k/v projection runs as one matmul per column block of its
+# weight, so q, k and v come out as separate arrays: slicing one fused output copies them in a kernel of its own
+# (cuDNN's attention and XLA's take dense operands). Compiled for an H100, a qwen05b inference step at batch 64 wrote
+# 5.3 GB in the ViTs' slices (bench/gpu_compile.py); sliced weights are 6 MB a block, in six small kernels. Below
+# it one matmul stays: at batch 1 those kernels and two more matmuls would outweigh copying a few hundred KB. Read
+# when a program is traced, so set it before tracing (the benches' --split-rows).
+SPLIT_PROJECTION_ROWS = 4096
+
+
+class BlockwiseDense(nn.Dense):
+    """`nn.Dense` (same parameters, same values) whose output columns come as `blocks` equal arrays, each from its
+    own matmul when the input has at least SPLIT_PROJECTION_ROWS rows, else sliced from one matmul."""
+
+    blocks: int = 3
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> tuple[jax.Array, ...]:
+        kernel = self.param("kernel", self.kernel_init, (inputs.shape[-1], self.features), self.param_dtype)
+        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(inputs, kernel, bias, dtype=self.dtype)
+        if math.prod(x.shape[:-1]) < SPLIT_PROJECTION_ROWS:
+            return tuple(jnp.split(jnp.dot(x, kernel) + bias, self.blocks, axis=-1))
+        return tuple(jnp.dot(x, k) + b for k, b in zip(jnp.split(kernel, self.blocks, axis=1),
+                                                           jnp.split(bias, self.blocks), strict=True))
+
+
 class MultiHeadAttention(nn.Module):
     """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`).
 
@@ -207,8 +233,8 @@ class MultiHeadAttention(nn.Module):
                                              head_offsets=offsets, key_length=key_length)
             return dense(width, "proj")(out)
         if context is None and keys_values is None:
-            qkv = dense(3 * width, "qkv")(x)
-            q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
+            blocks = BlockwiseDense(3 * width, dtype=self.dtype, kernel_init=self.kernel_init, name="qkv")(x)
+            q, k, v = (block.reshape(b, t, self.heads, head_dim) for block in blocks)
         else:
             q = dense(width, "q")(x).reshape(b, t, self.heads, head_dim)
             if keys_values is None:
