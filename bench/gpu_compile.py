@@ -45,7 +45,7 @@ from jax.experimental import topologies  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
-from cronus_jax.model import cronus, dit_kernels  # noqa: E402
+from cronus_jax.model import cronus, dit_kernels, layers  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
@@ -53,7 +53,7 @@ from cronus_jax.train.loop import setup  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations, parse_computations  # noqa: E402
-from inference import LAYOUTS, PROMPT_TOKENS, compiled_memory_gib, control_step  # noqa: E402
+from inference import LAYOUTS, PROMPT_TOKENS, add_split_rows_argument, compiled_memory_gib, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
 from train_step import bench_config, synthetic_batch  # noqa: E402
 
@@ -219,9 +219,11 @@ def main() -> None:
                         help="with --train: each layer stack unrolled, or as one lax.scan (train.scan_layers)")
     parser.add_argument("--remat", nargs="+", default=["none"], choices=("none",) + REMAT_POLICIES,
                         help="with --train: each layer rematerialised keeping what the policy names, or not at all")
+    add_split_rows_argument(parser)
     parser.add_argument("--save-hlo", default=None, metavar="DIR", help="also write each compiled program's HLO text")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     device = compile_only_gpu()
     if args.train:
         train_rows(args, device)

@@ -285,6 +285,14 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     return rows
 
 
+def add_split_rows_argument(parser: argparse.ArgumentParser) -> None:
+    """--split-rows, for `layers.SPLIT_PROJECTION_ROWS`: the caller sets it from the parsed value before tracing."""
+    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
+                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when a program is traced): "
+                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
+                             "weight's columns")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", "--config", nargs="+", default=["qwen05b", "llama7b"])
@@ -307,10 +315,7 @@ def main() -> None:
                              "(policy.gpu_compiler_options)")
     parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
                         help="the parameters as Policy runs them (cronus.inference_params) or as stored")
-    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
-                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when a program is traced): "
-                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
-                             "weight's columns")
+    add_split_rows_argument(parser)
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()

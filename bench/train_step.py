@@ -30,8 +30,8 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import (compiled_memory_gib, device_ceilings, forward_flops, gib, peak_memory_gib,  # noqa: E402
-                       random_params, timed)
+from inference import (add_split_rows_argument, compiled_memory_gib, device_ceilings, forward_flops, gib,  # noqa: E402
+                       peak_memory_gib, random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 
 from cronus_jax.model import cronus, layers  # noqa: E402
@@ -107,10 +107,7 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=None,
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
-    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
-                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when the step is traced): "
-                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
-                             "weight's columns")
+    add_split_rows_argument(parser)
     parser.add_argument("--peak-tflops", type=float, default=None)
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)

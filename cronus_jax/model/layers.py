@@ -178,8 +178,8 @@ SPLIT_PROJECTION_ROWS = 4096
 
 
 class BlockwiseDense(nn.Dense):
-    """`nn.Dense` (same parameters, same values) whose output columns come as `blocks` equal arrays, each from its
-    own matmul when the input has at least SPLIT_PROJECTION_ROWS rows, else sliced from one matmul."""
+    """`nn.Dense` (same parameters, same values) whose output comes as `blocks` equal column blocks, each from a
+    matmul of its own."""
 
     blocks: int = 3
 
@@ -188,8 +188,6 @@ class BlockwiseDense(nn.Dense):
         kernel = self.param("kernel", self.kernel_init, (inputs.shape[-1], self.features), self.param_dtype)
         bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
         x, kernel, bias = nn.dtypes.promote_dtype(inputs, kernel, bias, dtype=self.dtype)
-        if math.prod(x.shape[:-1]) < SPLIT_PROJECTION_ROWS:
-            return tuple(jnp.split(jnp.dot(x, kernel) + bias, self.blocks, axis=-1))
         return tuple(jnp.dot(x, k) + b for k, b in zip(jnp.split(kernel, self.blocks, axis=1),
                                                            jnp.split(bias, self.blocks), strict=True))
 
@@ -232,9 +230,12 @@ class MultiHeadAttention(nn.Module):
             out = dit_kernels.head_attention(queries, keys_values, heads=self.heads, head_dim=head_dim,
                                              head_offsets=offsets, key_length=key_length)
             return dense(width, "proj")(out)
-        if context is None and keys_values is None:
+        if context is None and keys_values is None and b * t >= SPLIT_PROJECTION_ROWS:
             blocks = BlockwiseDense(3 * width, dtype=self.dtype, kernel_init=self.kernel_init, name="qkv")(x)
             q, k, v = (block.reshape(b, t, self.heads, head_dim) for block in blocks)
+        elif context is None and keys_values is None:
+            qkv = dense(3 * width, "qkv")(x)
+            q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
         else:
             q = dense(width, "q")(x).reshape(b, t, self.heads, head_dim)
             if keys_values is None:
