@@ -631,6 +631,10 @@ def test_gpu_jobs_name_existing_scripts_and_flags():
     for line in listed:
         script = line.split("python ", 1)[1].split()[0]
         source = (ROOT / script).read_text()
+        # and the bench modules it imports, where shared flags are defined (inference.add_split_rows_argument)
+        source += "".join((ROOT / "bench" / f"{module}.py").read_text()
+                          for module in re.findall(r"^from (\w+) import", source, re.MULTILINE)
+                          if (ROOT / "bench" / f"{module}.py").exists())
         for flag in re.findall(r"(--[\w-]+)", line.split("python ", 1)[1]):
             assert f'"{flag}"' in source, f"{line}: {script} has no {flag}"
     unknown = subprocess.run(["bash", str(ROOT / "bench" / "gpu_jobs.sh"), "nope"], capture_output=True, text=True)
