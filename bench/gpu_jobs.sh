@@ -29,8 +29,8 @@ job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --
 # Both policies at batch 256 in one process: the learned row and its policy-free baseline side by side.
 job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 256 --steps 10 --repeats 2 --out {out}"
 # The learned policy in the loop at the issue's largest batch, with its policy-free baseline in the same process.
-job eval_1024   330 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 1024 --steps 10 --repeats 2 \
---out {out}"
+job eval_1024   330 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 1024 --steps 10 \
+--repeats 2 --out {out}"
 job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
@@ -147,8 +147,8 @@ job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 -
 # Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
 # defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
 # buffers off, so that each cuBLAS and cuDNN call is named in the trace).
-job inf_b64_parts 240 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 64 --dit-kernels reduce --attention cudnn \
---gemms cublaslt --parts --profile 3 --out {out}"
+job inf_b64_parts 240 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 64 \
+--dit-kernels reduce --attention cudnn --gemms cublaslt --parts --profile 3 --out {out}"
 # inf_batches with every fused q/k/v projection one matmul sliced into three (the code before
 # layers.SPLIT_PROJECTION_ROWS): `inf_batches inf_batches_joined` times the split projections against it.
 job inf_batches_joined 240 "" "bench/inference.py --variants qwen05b --batches 8 64 --dit-kernels reduce \

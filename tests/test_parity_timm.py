@@ -242,7 +242,8 @@ def test_vits_match_timm_with_each_qkv_block_its_own_matmul(siglip, dino, pixels
     def matmuls(cfg, params, split_rows):
         monkeypatch.setattr(layers, "SPLIT_PROJECTION_ROWS", split_rows)
         jax.clear_caches()  # the constant is read while tracing: no trace from before may be reused
-        return str(jax.make_jaxpr(lambda p, x: run_ours(cfg, p, x)[0])(params, jnp.asarray(pixels))).count("dot_general")
+        jaxpr = jax.make_jaxpr(lambda p, x: run_ours(cfg, p, x)[0])(params, jnp.asarray(pixels))
+        return str(jaxpr).count("dot_general")
 
     for (_, paths, (block, final, _)), cfg, name in ((siglip, SIGLIP_CFG, "siglip"), (dino, DINO_CFG, "dino")):
         params = vit_params_from_timm(read_state_dict(paths["pt"]), cfg)
@@ -251,6 +252,8 @@ def test_vits_match_timm_with_each_qkv_block_its_own_matmul(siglip, dino, pixels
         feat, normed, _ = run_ours(cfg, params, jnp.asarray(pixels))
         _close(f"{name} block -2 patches, split projections", feat, block)
         _close(f"{name} final norm, split projections", normed, final)
+    monkeypatch.undo()
+    jax.clear_caches()  # nor may a later test reuse one traced here
 
 
 def test_dino_with_prefix_position_rows_is_folded(pixels):

@@ -193,7 +193,8 @@ class BlockwiseDense(nn.Dense):
 
 
 class MultiHeadAttention(nn.Module):
-    """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`).
+    """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`). From
+    SPLIT_PROJECTION_ROWS rows on, the self-attention's q, k and v come from one matmul each (`BlockwiseDense`).
 
     `attention_impl`: as `attention`'s; "reduce" (the DiT's `kernels="reduce"`): `reduced_attention`; or "pallas"
     (the DiT's `kernels="pallas"`): one Pallas kernel reading the heads from the fused projections
