@@ -45,7 +45,7 @@ from jax.experimental import topologies  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
-from cronus_jax.model import cronus, dit_kernels, layers  # noqa: E402
+from cronus_jax.model import cronus, dit_kernels  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
@@ -223,7 +223,6 @@ def main() -> None:
     parser.add_argument("--save-hlo", default=None, metavar="DIR", help="also write each compiled program's HLO text")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     device = compile_only_gpu()
     if args.train:
         train_rows(args, device)

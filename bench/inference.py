@@ -285,9 +285,17 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     return rows
 
 
+class _SetSplitRows(argparse.Action):
+    """Sets `layers.SPLIT_PROJECTION_ROWS` as the flag is parsed, before anything is traced."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        layers.SPLIT_PROJECTION_ROWS = value
+        setattr(namespace, self.dest, value)
+
+
 def add_split_rows_argument(parser: argparse.ArgumentParser) -> None:
-    """--split-rows, for `layers.SPLIT_PROJECTION_ROWS`: the caller sets it from the parsed value before tracing."""
-    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS,
+    """--split-rows: `layers.SPLIT_PROJECTION_ROWS` for the whole run, set when the flag is parsed."""
+    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS, action=_SetSplitRows,
                         help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when a program is traced): "
                              "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
                              "weight's columns")
@@ -319,7 +327,6 @@ def main() -> None:
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)

@@ -34,7 +34,7 @@ from inference import (add_split_rows_argument, compiled_memory_gib, device_ceil
                        peak_memory_gib, random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
 
-from cronus_jax.model import cronus, layers  # noqa: E402
+from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
@@ -112,7 +112,6 @@ def main() -> None:
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    layers.SPLIT_PROJECTION_ROWS = args.split_rows
     ceilings = device_ceilings()
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
     rows = []

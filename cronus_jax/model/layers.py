@@ -231,12 +231,13 @@ class MultiHeadAttention(nn.Module):
             out = dit_kernels.head_attention(queries, keys_values, heads=self.heads, head_dim=head_dim,
                                              head_offsets=offsets, key_length=key_length)
             return dense(width, "proj")(out)
-        if context is None and keys_values is None and b * t >= SPLIT_PROJECTION_ROWS:
-            blocks = BlockwiseDense(3 * width, dtype=self.dtype, kernel_init=self.kernel_init, name="qkv")(x)
-            q, k, v = (block.reshape(b, t, self.heads, head_dim) for block in blocks)
-        elif context is None and keys_values is None:
-            qkv = dense(3 * width, "qkv")(x)
-            q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
+        if context is None and keys_values is None:
+            if b * t >= SPLIT_PROJECTION_ROWS:
+                blocks = BlockwiseDense(3 * width, dtype=self.dtype, kernel_init=self.kernel_init, name="qkv")(x)
+                q, k, v = (block.reshape(b, t, self.heads, head_dim) for block in blocks)
+            else:
+                qkv = dense(3 * width, "qkv")(x)
+                q, k, v = jnp.split(qkv.reshape(b, t, 3 * self.heads, head_dim), 3, axis=2)
         else:
             q = dense(width, "q")(x).reshape(b, t, self.heads, head_dim)
             if keys_values is None:
