@@ -161,6 +161,11 @@ job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 -
 # torch.compile's first step takes 86-111 s a batch on an H200 (2026-12-23), so the compiled rows get a job of their
 # own: at 240 s with eager beside them, the job ended before compiled batch 64.
 job torch_inf   360 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile --out {out}"
+# torch.compile's side of inf_b8_parts and inf_b64_parts: the step, then its backbone and its sampler alone, with the
+# step's own compiled graphs. On one warm machine, `inf_b8_parts inf_b64_parts` then this job split the batch-8 and -64
+# gaps between the two halves.
+job torch_inf_parts 330 "" "bench/torch_baseline.py --variants qwen05b --batches 8 64 --modes compile --parts \
+--out {out}"
 job torch_eager 200 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"

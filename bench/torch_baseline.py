@@ -279,6 +279,33 @@ def sync_fn(device):
     return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
 
+def part_times_ms(encode, denoise, plan, images, ids, state, mode: str, device, iters: int) -> dict[str, float]:
+    """Median ms of the step's two halves, as bench/inference.py's --parts, with the step's own compiled stages (no
+    graph is built again): the current frame's backbone pass (with the FIFO's few gathers), and the 10 guided DDIM
+    steps over that frame's feature chunk."""
+    graphs = mode == "compile" and device.type == "cuda"
+
+    def backbone():
+        if graphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        return encode(images, ids, state[0], state[1])
+
+    _, chunk2, noise = backbone()
+    chunk2, noise = chunk2.clone(), noise.clone()  # outlive the next replay of the backbone's graph
+
+    def sampler():
+        if graphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        x = noise
+        for t, coef in plan:
+            x = denoise(x, chunk2, t, coef)
+        return x
+
+    sync = sync_fn(device)
+    return {"backbone_ms": 1e3 * statistics.median(timed(backbone, sync, warmup=3, iters=iters)[0]),
+            "sampler_ms": 1e3 * statistics.median(timed(sampler, sync, warmup=3, iters=iters)[0])}
+
+
 def bench_inference(variant: str, args, device) -> list[dict]:
     c = CronusConfig.from_dict(model_preset(variant))
     with torch.device(device):
@@ -319,8 +346,10 @@ def bench_inference(variant: str, args, device) -> list[dict]:
 
                     reset_peak(device)
                     times, first = timed(step, sync_fn(device), warmup=3, iters=args.iters)
-                row = {**base, **summary(times), "steps_per_s": batch / statistics.median(times),
-                       "first_step_s": first, "weight_bytes": weight_bytes, "peak_memory_gib": peak_gib(device)}
+                    row = {**base, **summary(times), "steps_per_s": batch / statistics.median(times),
+                           "first_step_s": first, "weight_bytes": weight_bytes, "peak_memory_gib": peak_gib(device)}
+                    if args.parts:
+                        row.update(part_times_ms(encode, denoise, plan, images, ids, state, mode, device, args.iters))
             except Exception as e:  # a compile failure or OOM is a result; larger batches are skipped
                 row = {**base, "error": type(e).__name__, "message": str(e)[:300]}
             rows.append(row)
@@ -473,6 +502,7 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--modes", nargs="+", default=["eager", "compile"], choices=("eager", "compile"))
     parser.add_argument("--iters", type=int, default=30)
+    parser.add_argument("--parts", action="store_true", help="also time the backbone and the sampler alone")
     parser.add_argument("--compile_mode", default="reduce-overhead",
                         choices=("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"))
     parser.add_argument("--train", action="store_true", help="time the post-training step instead of inference")

@@ -616,10 +616,13 @@ def test_eval_bench_times_the_policy_in_the_loop():
 
 
 def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
-    result = run_bench("torch_baseline.py", "--variants", "tiny", "--batches", "1", "--modes", "eager", "--iters", "2")
+    result = run_bench("torch_baseline.py", "--variants", "tiny", "--batches", "1", "--modes", "eager", "--iters", "2",
+                       "--parts")
     (row,) = result["rows"]
     assert (row["framework"], row["mode"], row["variant"], row["batch"]) == ("torch", "eager", "tiny", 1)
     assert _positive(row["median_ms"]) and row["peak_memory_gib"] is None
+    # --parts: the backbone and the 10 DDIM steps timed alone, each a part of the whole step
+    assert _positive(row["backbone_ms"]) and _positive(row["sampler_ms"])
 
 
 def test_gpu_jobs_name_existing_scripts_and_flags():
