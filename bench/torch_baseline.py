@@ -349,7 +349,11 @@ def bench_inference(variant: str, args, device) -> list[dict]:
                     row = {**base, **summary(times), "steps_per_s": batch / statistics.median(times),
                            "first_step_s": first, "weight_bytes": weight_bytes, "peak_memory_gib": peak_gib(device)}
                     if args.parts:
-                        row.update(part_times_ms(encode, denoise, plan, images, ids, state, mode, device, args.iters))
+                        try:  # the step's row stands even where timing its halves alone fails
+                            row.update(part_times_ms(encode, denoise, plan, images, ids, state, mode, device,
+                                                     args.iters))
+                        except Exception as e:
+                            row["parts_error"] = f"{type(e).__name__}: {str(e)[:300]}"
             except Exception as e:  # a compile failure or OOM is a result; larger batches are skipped
                 row = {**base, "error": type(e).__name__, "message": str(e)[:300]}
             rows.append(row)

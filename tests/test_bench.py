@@ -621,7 +621,7 @@ def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
     (row,) = result["rows"]
     assert (row["framework"], row["mode"], row["variant"], row["batch"]) == ("torch", "eager", "tiny", 1)
     assert _positive(row["median_ms"]) and row["peak_memory_gib"] is None
-    # --parts: the backbone and the 10 DDIM steps timed alone, each a part of the whole step
+    # --parts: the backbone and the 10 DDIM steps, each timed alone
     assert _positive(row["backbone_ms"]) and _positive(row["sampler_ms"])
 
 
