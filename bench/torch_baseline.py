@@ -279,27 +279,33 @@ def sync_fn(device):
     return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
 
 
+def mark_graph_step(mode: str, device) -> None:
+    """Under CUDA graphs (compile mode on the GPU), a new step begins, so the last replay's outputs may be overwritten."""
+    if mode == "compile" and device.type == "cuda":
+        torch.compiler.cudagraph_mark_step_begin()
+
+
+def denoise_all(denoise, plan, x, chunk2):
+    """The guided DDIM steps of `plan`, highest timestep first, from noise `x`."""
+    for t, coef in plan:
+        x = denoise(x, chunk2, t, coef)
+    return x
+
+
 def part_times_ms(encode, denoise, plan, images, ids, state, mode: str, device, iters: int) -> dict[str, float]:
     """Median ms of the step's two halves, as bench/inference.py's --parts, with the step's own compiled stages (no
     graph is built again): the current frame's backbone pass (with the FIFO's few gathers), and the 10 guided DDIM
     steps over that frame's feature chunk."""
-    graphs = mode == "compile" and device.type == "cuda"
-
     def backbone():
-        if graphs:
-            torch.compiler.cudagraph_mark_step_begin()
+        mark_graph_step(mode, device)
         return encode(images, ids, state[0], state[1])
 
     _, chunk2, noise = backbone()
     chunk2, noise = chunk2.clone(), noise.clone()  # outlive the next replay of the backbone's graph
 
     def sampler():
-        if graphs:
-            torch.compiler.cudagraph_mark_step_begin()
-        x = noise
-        for t, coef in plan:
-            x = denoise(x, chunk2, t, coef)
-        return x
+        mark_graph_step(mode, device)
+        return denoise_all(denoise, plan, noise, chunk2)
 
     sync = sync_fn(device)
     return {"backbone_ms": 1e3 * statistics.median(timed(backbone, sync, warmup=3, iters=iters)[0]),
@@ -334,11 +340,9 @@ def bench_inference(variant: str, args, device) -> list[dict]:
                              torch.zeros(batch, dtype=torch.long, device=device)]
 
                     def step():
-                        if mode == "compile" and device.type == "cuda":
-                            torch.compiler.cudagraph_mark_step_begin()
+                        mark_graph_step(mode, device)
                         current, chunk2, x = encode(images, ids, state[0], state[1])
-                        for t, coef in plan:
-                            x = denoise(x, chunk2, t, coef)
+                        x = denoise_all(denoise, plan, x, chunk2)
                         action, *new = finish(x, current, state[0], state[1], state[2], state[3])
                         # CUDA-graph outputs are overwritten by the next replay; the carried state must not be.
                         state[:] = [v.clone() for v in new] if mode == "compile" else new
