@@ -280,7 +280,8 @@ def sync_fn(device):
 
 
 def mark_graph_step(mode: str, device) -> None:
-    """Under CUDA graphs (compile mode on the GPU), a new step begins, so the last replay's outputs may be overwritten."""
+    """Under CUDA graphs (compile mode on the GPU): a new step begins, so the last replay's outputs may be
+    overwritten."""
     if mode == "compile" and device.type == "cuda":
         torch.compiler.cudagraph_mark_step_begin()
 
