@@ -201,7 +201,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", "--config", nargs="+", default=["qwen05b"])
     parser.add_argument("--batches", nargs="+", type=int, default=[1])
-    parser.add_argument("--dit-kernels", nargs="+", default=list(DIT_KERNELS), choices=DIT_KERNELS)
+    parser.add_argument("--dit-kernels", nargs="+", default=["xla", "reduce", "pallas"], choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
     parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
                         help="how the matmuls compile (policy.gpu_compiler_options)")

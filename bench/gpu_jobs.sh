@@ -74,8 +74,9 @@ job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 64 --attention cudnn --profile 2 --out {out}"
 # The largest post-training batch on an H100 with cuDNN's attention (planned 61.0 GiB), no profile: JAX's side of the
-# comparison with torch_train_compile.
-job train_fit 200 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
+# comparison with torch_train_compile. 121 s to draw and compile on one H200 (2026-12-23), over 200 s on another
+# (2026-12-24, no row), hence 300 s.
+job train_fit 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --out {out}"
 # train_fit with each ViT's q, k and v from three matmuls (layers.SPLIT_PROJECTION_ROWS at 4,096 rows; off by
 # default). On an H200 (2026-12-23) it had not compiled after 200 s, where train_fit compiled in 121 s.
@@ -140,10 +141,14 @@ job inf_qwen_levers 230 "" "bench/inference.py --variants qwen05b --batches 1 --
 # ... and llama7b's, whose merged q/k/v copies were 3.0 GiB a step.
 job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --layout inference stored --dots separate merged --out {out}"
-# Policy's defaults (auto attention: cuDNN's on the GPU) at batches 1, 8 and 64; run `inf_batches torch_inf` in one
-# call for the PyTorch rows beside them.
-job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --dit-kernels reduce --attention cudnn \
+# Policy's defaults (auto attention: cuDNN's on the GPU; the "auto" DiT) at batches 1, 8 and 64; run
+# `inf_batches torch_inf` in one call for the PyTorch rows beside them.
+job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --attention cudnn \
 --gemms cublaslt --out {out}"
+# The DiT's attentions as fused products and sums against XLA's matmuls, at each batch: where the one overtakes the
+# other is `dit.REDUCE_MAX_SEQUENCES`, "auto"'s switch (between batch 8 and 16 on one H200, 2026-12-24).
+job inf_dit_batches 420 "" "bench/inference.py --variants qwen05b --batches 1 8 12 16 32 64 --dit-kernels reduce xla \
+--attention cudnn --gemms cublaslt --out {out}"
 # Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
 # defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
 # buffers off, so that each cuBLAS and cuDNN call is named in the trace).
@@ -170,7 +175,8 @@ job torch_eager 200 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
 # torch.compile alone at train_fit's batch, 64. Its first step compiled in 230 s on an H200 (2026-12-21); with
-# train_fit first, `train_fit torch_train_compile` is one call of about 450 s: both sides of #8's comparison.
+# train_fit in the call before it on the same warm machine (their limits sum past a call's 600 s), both sides of #8's
+# training comparison.
 job torch_train_compile 420 "" "bench/torch_baseline.py --train --train_batches 64 --modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"

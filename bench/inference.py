@@ -214,7 +214,7 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str, str, str]] = (
-                      ("xla", "reduce", "cublaslt", "serial", "separate", "inference"),),
+                      ("xla", "auto", "cublaslt", "serial", "separate", "inference"),),
                   profile_steps: int = 0) -> list[dict]:
     """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, layout) of `kernel_choices`, all on
     the same random weights drawn once (the choices share one parameter tree; the "inference" layout gets it
@@ -311,8 +311,9 @@ def main() -> None:
     # Several values of these six: every combination, each a row, on the same weights in this one process.
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS,
                         help="cudnn: the backbone's attentions as cuDNN's fused kernel")
-    parser.add_argument("--dit-kernels", nargs="+", default=["reduce"], choices=DIT_KERNELS,
-                        help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels")
+    parser.add_argument("--dit-kernels", nargs="+", default=["auto"], choices=DIT_KERNELS,
+                        help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels; "
+                             "auto (Policy's default): reduce up to batch 8, xla's matmuls past it")
     parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
                         help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,

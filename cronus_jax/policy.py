@@ -223,15 +223,17 @@ class Policy:
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
     `attention`: the backbone's attention, "xla", "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
     as fast as XLA's at batch 1, 20% faster at batch 64) or "auto" (cuDNN's on an NVIDIA GPU in bf16, else XLA's;
-    `self.attention` is the one chosen). The defaults ("reduce" DiT, cuBLASLt, serial graphs, separate
-    dots) were the fastest qwen05b step measured on an H100: 10.7 ms against 12.2 ms for XLA's (BENCHMARKS.md).
+    `self.attention` is the one chosen). The defaults ("auto" DiT, which is "reduce" up to batch 8, cuBLASLt,
+    serial graphs, separate dots) were the fastest qwen05b step measured on an H100: 10.7 ms at batch 1 against
+    12.2 ms for XLA's; past batch 8 the DiT's matmuls beat "reduce" (108 against 129 ms at batch 64 on an H200,
+    `dit.REDUCE_MAX_SEQUENCES`, BENCHMARKS.md).
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
     `self.params` are in the model's inference layout (`cronus.inference_params`)."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
-                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "reduce", attention: str = "auto",
+                 seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "auto", attention: str = "auto",
                  gemms: str = "cublaslt", graphs: str = "serial"):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)

@@ -481,6 +481,25 @@ def test_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params, 
     np.testing.assert_allclose(np.asarray(fused), np.asarray(reference), rtol=1e-4, atol=1e-5)
 
 
+def test_auto_dit_kernels_compile_reduce_up_to_sixteen_sequences_and_xla_past_them(tiny_config, params):
+    """`dit_kernels="auto"` (Policy's default) lowers the sampler to exactly "reduce"'s program at batch 8, whose
+    guidance makes 16 DiT sequences, and to "xla"'s at batch 9 (18): the choice is made per call from its shape,
+    so one policy compiles each batch size the faster way (BENCHMARKS.md)."""
+    from cronus_jax.model import dit
+
+    assert dit.REDUCE_MAX_SEQUENCES == 16
+    sample = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
+
+    def program(kernels, batch):
+        chunk = jnp.zeros((batch, tiny_config.num_frames, tiny_config.llm.width))
+        return sample.lower(cronus.CronusVLA(tiny_config, dit_kernels=kernels), params, chunk).as_text()
+
+    for batch, expected, other in ((8, "reduce", "xla"), (9, "xla", "reduce")):
+        auto = program("auto", batch)
+        assert auto == program(expected, batch), batch
+        assert auto != program(other, batch), batch
+
+
 @pytest.mark.parametrize("kernels", ["reduce", "pallas"])
 def test_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_config, kernels):
     """On the GPU the kernels run in bf16: their mean rounding error against the float32 DiT (same
@@ -569,6 +588,7 @@ def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     expected = r"dit_kernels='pallas' cannot run this DiT: head_dim 24 \(width 96 / heads 4\) must be a power of two"
     with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, dit_kernels="pallas"), jax.random.key(0)))
-    with pytest.raises(ValueError, match=r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas'\)"):
+    expected = r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas', 'auto'\)"
+    with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
                                                   jax.random.key(0)))

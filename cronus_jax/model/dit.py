@@ -84,6 +84,20 @@ class DiTBlock(nn.Module):
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
 
+# "auto" runs "reduce" up to this many DiT sequences (a policy batch of 8 with guidance's two rows each), "xla" past
+# it. On one H200 (BENCHMARKS.md, 2026-12-24), qwen05b's step with "reduce" against "xla": 18.1 / 22.4 ms at batch 1,
+# 30.7 / 32.4 at 8, 44.8 / 41.0 at 16, 128.8 / 108.3 at 64. Reduce's fused products and sums save launches, but
+# its kernels grow with the rows and at batch 64 took 20 ms a step (the profile), where matmuls take a fraction.
+REDUCE_MAX_SEQUENCES = 16
+
+
+def resolved_kernels(kernels: str, sequences: int) -> str:
+    """The kernels a DiT call on `sequences` rows compiles: `kernels`, with "auto" resolved by REDUCE_MAX_SEQUENCES."""
+    if kernels != "auto":
+        return kernels
+    return "reduce" if sequences <= REDUCE_MAX_SEQUENCES else "xla"
+
+
 def padded_tokens(tokens: int, kernels: str) -> int:
     """The token count the blocks run on. "pallas": a power of two (`dit_kernels.padded_length`). "reduce": a
     multiple of 8, the row multiple cuBLAS takes bf16 matmuls in; on 17 tokens XLA pads each cuBLAS matmul's
@@ -98,7 +112,8 @@ class DiT(nn.Module):
     `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
     tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block is 13 kernels a DDIM step
     compiled for an H100, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
-    interpreted off the GPU). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
+    interpreted off the GPU); or "auto": "reduce" for a few sequences, "xla" for many (`resolved_kernels`), each call
+    by its batch. `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
@@ -136,10 +151,11 @@ class DiT(nn.Module):
         context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned; with
         `step_embeddings` (B, width), t's rows of `timestep_table`, t is not embedded again."""
         c = self.config
-        padded = self.kernels != "xla" and not self.is_initializing()
-        if self.kernels == "pallas":
+        kernels = resolved_kernels(self.kernels, noisy_actions.shape[0])
+        padded = kernels != "xla" and not self.is_initializing()
+        if kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)
-        action_dense = SummedDense if self.kernels == "reduce" else nn.Dense
+        action_dense = SummedDense if kernels == "reduce" else nn.Dense
         actions = action_dense(c.width, dtype=self.dtype, kernel_init=dense_init, name="action_embedder")(
             noisy_actions.astype(self.dtype))
         if step_embeddings is None:
@@ -149,14 +165,14 @@ class DiT(nn.Module):
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
         block = rematerialized(DiTBlock, self.remat)
-        blocks = [block(c, self.dtype, self.kernels if padded else self.attention_impl, name=f"blocks_{i}")
+        blocks = [block(c, self.dtype, kernels if padded else self.attention_impl, name=f"blocks_{i}")
                   for i in range(c.depth)]
         tokens = x.shape[1]
         if padded:
             # Padded once (padding rows are never attended to), cut at the output, where the slice joins the
             # sampler's next fusion instead of being a kernel of its own.
             keys_values = keys_values or self.cross_keys_values(context)
-            x = jnp.pad(x, ((0, 0), (0, padded_tokens(tokens, self.kernels) - tokens), (0, 0)))
+            x = jnp.pad(x, ((0, 0), (0, padded_tokens(tokens, kernels) - tokens), (0, 0)))
         if keys_values is not None:
             for block, block_keys_values in zip(blocks, keys_values, strict=True):
                 x = block(x, None, block_keys_values, tokens, context.shape[1])
