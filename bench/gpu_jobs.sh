@@ -149,6 +149,11 @@ job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 -
 # other is `dit.REDUCE_MAX_SEQUENCES`, "auto"'s switch (between batch 8 and 16 on one H200, 2026-12-24).
 job inf_dit_batches 420 "" "bench/inference.py --variants qwen05b --batches 1 8 12 16 32 64 --dit-kernels reduce xla \
 --attention cudnn --gemms cublaslt --out {out}"
+# cuDNN's attention in the DiT (`--dit-kernels cudnn`, not yet timed): one kernel an attention, on tensor cores, where
+# "xla" runs about 8 (batched matmuls, softmax, head transposes; 3,954 kernels a step at batch 64 against "reduce"'s
+# 2,134, compiled for an H100 on the CPU) and "reduce"'s one fused kernel grows with the batch.
+job inf_dit_cudnn 420 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --dit-kernels reduce xla cudnn \
+--attention cudnn --gemms cublaslt --out {out}"
 # Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
 # defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
 # buffers off, so that each cuBLAS and cuDNN call is named in the trace).

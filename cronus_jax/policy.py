@@ -240,6 +240,9 @@ class Policy:
         self.horizon = settings.horizon or 7
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
+        if dit_kernels == "cudnn" and jax.default_backend() != "gpu":
+            raise ConfigError(f"dit_kernels='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
+                              f"{jax.default_backend()}, so use dit_kernels='auto'.")
         self.attention = policy_attention(attention, dtype, config.backbone_head_dims)
         self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)

@@ -419,6 +419,36 @@ def test_cudnn_training_step_compiles_for_an_h100_with_an_odd_llm_sequence(monke
     assert calls["Softmax"] >= 4 and calls["SoftmaxBackward"] >= 2
 
 
+def test_cudnn_dit_compiles_each_attention_into_one_cudnn_kernel_for_an_h100(tiny_config):
+    """`dit_kernels="cudnn"`, compiled for an H100 on this CPU through jax's cuDNN checks: in the DDIM loop's body each
+    block's self- and cross-attention is one cuDNN call on the unpadded 17 tokens and the condition's tokens, where the
+    matmul form ("xla") has none and runs its batched matmuls and head transposes instead."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import gpu_compile
+    import jax
+    import jax.numpy as jnp
+
+    from cronus_jax.model import cronus
+    from cronus_jax.policy import gpu_compiler_options
+
+    device = gpu_compile.compile_only_gpu()
+    chunk = jax.ShapeDtypeStruct((2, tiny_config.num_frames, tiny_config.llm.width), jnp.bfloat16,
+                                 sharding=jax.sharding.SingleDeviceSharding(device))
+
+    shapes = jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config), jax.random.key(0)))
+    params = gpu_compile.abstract_on(shapes, device, jnp.bfloat16)
+
+    def cudnn_calls(kernels):
+        model = cronus.CronusVLA(tiny_config, dtype=jnp.bfloat16, dit_kernels=kernels)
+        sample = jax.jit(lambda p, c: cronus.sample_actions(model, p, c, jax.random.key(1)),
+                         compiler_options=gpu_compiler_options("cublaslt", "serial"))  # Policy's
+        text = sample.lower(params, chunk).compile().as_text()
+        return re.findall(r'custom_call_target="__cudnn\$fmha(\w+)"', text)
+
+    assert cudnn_calls("cudnn") == ["Softmax"] * (2 * tiny_config.decoder.depth)
+    assert cudnn_calls("xla") == []
+
+
 def test_train_step_bench_reports_mfu():
     result = run_bench("train_step.py", "--config", "tiny", "--batches", "2", "--iters", "2", "--profile", "1")
     (row,) = result["rows"]

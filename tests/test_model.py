@@ -588,7 +588,7 @@ def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     expected = r"dit_kernels='pallas' cannot run this DiT: head_dim 24 \(width 96 / heads 4\) must be a power of two"
     with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, dit_kernels="pallas"), jax.random.key(0)))
-    expected = r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas', 'auto'\)"
+    expected = r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas', 'auto', 'cudnn'\)"
     with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
                                                   jax.random.key(0)))

@@ -164,7 +164,10 @@ def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
         for policy in fused:
             got = policy.step(frame, "push the red block to the green square")
             np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=policy.model.dit_kernels)
-    with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, reduce, pallas, auto\."):
+    with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, reduce, pallas, auto, cudnn\."):
         Policy.load(bundle, dit_kernels="triton")
+    off_gpu = r"dit_kernels='cudnn' needs an NVIDIA GPU \(cuDNN\); this process runs on cpu"
+    with pytest.raises(ValueError, match=off_gpu):
+        Policy.load(bundle, dit_kernels="cudnn")
     with pytest.raises(ValueError, match=r"gemms='cublas'; expected one of xla, cublaslt\."):
         Policy.load(bundle, gemms="cublas")

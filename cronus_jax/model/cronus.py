@@ -36,7 +36,8 @@ class CronusVLA(nn.Module):
     one layer per stack in the compiled program; the parameters and the results are the same either way.
     `dit_kernels`: the DiT's attentions as XLA's batched matmuls ("xla"), as XLA's fused products and sums
     ("reduce"), or as one Pallas kernel each ("pallas", `dit_kernels.py`; inference only): fewer kernels for
-    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py.
+    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py; "auto", by batch (`dit.resolved_kernels`); or
+    "cudnn", one cuDNN kernel each (NVIDIA GPUs, bf16), the DiT's matmul form without its transposes.
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way.
     `inference_layout`: runs on the parameters `inference_params` makes from the stored layout, the same model in
@@ -61,8 +62,10 @@ class CronusVLA(nn.Module):
         self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers,
                                  self.inference_layout, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
-        self.dit = DiT(c.decoder, self.dtype, self.remat, "xla", self.scan_layers, self.dit_kernels,
-                       name="dit")
+        # "cudnn" is XLA's blocks with cuDNN's attention, one kernel each on the unpadded tokens.
+        cudnn_dit = self.dit_kernels == "cudnn"
+        self.dit = DiT(c.decoder, self.dtype, self.remat, "cudnn" if cudnn_dit else "xla", self.scan_layers,
+                       "xla" if cudnn_dit else self.dit_kernels, name="dit")
         self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
 
     def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
