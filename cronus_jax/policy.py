@@ -61,15 +61,20 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     return options
 
 
+def check_cudnn_here(flag: str, value: str, instead: str) -> None:
+    """`flag=value` where "cudnn" is named on a process without a GPU: a clear error, where compiling would fail
+    with a lowering error that names neither."""
+    if value == "cudnn" and jax.default_backend() != "gpu":
+        raise ConfigError(f"{flag}='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
+                          f"{jax.default_backend()}, so use {instead}.")
+
+
 def policy_attention(attention: str, dtype: Any, head_dims: Sequence[int]) -> str:
     """The implementation a policy's backbone attention (one of ATTENTION_CHOICES) runs as on this process's
-    default device. cuDNN's, named, only where that is a GPU: elsewhere it would fail at compile time with a
-    lowering error that names neither."""
+    default device. cuDNN's, named, only where that is a GPU (`check_cudnn_here`)."""
     if attention not in ATTENTION_CHOICES:
         raise ConfigError(f"attention={attention!r}; expected one of {', '.join(ATTENTION_CHOICES)}.")
-    if attention == "cudnn" and jax.default_backend() != "gpu":
-        raise ConfigError(f"attention='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
-                          f"{jax.default_backend()}, so use attention='xla' or 'auto'.")
+    check_cudnn_here("attention", attention, "attention='xla' or 'auto'")
     return resolve_attention(attention, jax.devices()[0], dtype, head_dims)
 
 
@@ -240,9 +245,7 @@ class Policy:
         self.horizon = settings.horizon or 7
         if dit_kernels not in DIT_KERNELS:
             raise ConfigError(f"dit_kernels={dit_kernels!r}; expected one of {', '.join(DIT_KERNELS)}.")
-        if dit_kernels == "cudnn" and jax.default_backend() != "gpu":
-            raise ConfigError(f"dit_kernels='cudnn' needs an NVIDIA GPU (cuDNN); this process runs on "
-                              f"{jax.default_backend()}, so use dit_kernels='auto'.")
+        check_cudnn_here("dit_kernels", dit_kernels, "dit_kernels='auto'")
         self.attention = policy_attention(attention, dtype, config.backbone_head_dims)
         self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)

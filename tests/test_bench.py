@@ -434,7 +434,6 @@ def test_cudnn_dit_compiles_each_attention_into_one_cudnn_kernel_for_an_h100(tin
     device = gpu_compile.compile_only_gpu()
     chunk = jax.ShapeDtypeStruct((2, tiny_config.num_frames, tiny_config.llm.width), jnp.bfloat16,
                                  sharding=jax.sharding.SingleDeviceSharding(device))
-
     shapes = jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config), jax.random.key(0)))
     params = gpu_compile.abstract_on(shapes, device, jnp.bfloat16)
 
