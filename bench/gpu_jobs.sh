@@ -151,8 +151,10 @@ job inf_dit_batches 420 "" "bench/inference.py --variants qwen05b --batches 1 8 
 --attention cudnn --gemms cublaslt --out {out}"
 # cuDNN's attention in the DiT (`--dit-kernels cudnn`, not yet timed): one kernel an attention, on tensor cores, where
 # "xla" runs about 8 (batched matmuls, softmax, head transposes; 3,954 kernels a step at batch 64 against "reduce"'s
-# 2,134, compiled for an H100 on the CPU) and "reduce"'s one fused kernel grows with the batch.
-job inf_dit_cudnn 420 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --dit-kernels reduce xla cudnn \
+# 2,134, compiled for an H100 on the CPU) and "reduce"'s one fused kernel grows with the batch. Beside them the Pallas
+# kernel, one small program per (sequence, head), whose cost should grow with the batch without "reduce"'s large
+# tiles; it was last timed at batch 1 (2026-12-20). Batches 8 and 64, where "reduce" and "xla" trade places.
+job inf_dit_cudnn 420 "" "bench/inference.py --variants qwen05b --batches 8 64 --dit-kernels reduce xla cudnn pallas \
 --attention cudnn --gemms cublaslt --out {out}"
 # Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
 # defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
