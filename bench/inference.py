@@ -76,6 +76,17 @@ def back_to_back_seconds(fn, *args, calls: int = 10, groups: int = 7) -> float:
     return statistics.median(per_call)
 
 
+def round_trip_ms(args: tuple, iters: int) -> dict[str, float]:
+    """Median ms of one trivial kernel called with the step's `args`, and with its last argument alone. Their
+    difference is the host's cost of handing the step its buffers (about a thousand parameter leaves), which the
+    step pays on every call and which counts where the step is host-bound (batch 1)."""
+    probe = jax.jit(lambda *a: a[-1] + 1)
+    medians = {name: 1e3 * statistics.median(timed(probe, *a, iters=iters))
+               for name, a in (("round_trip_ms", args), ("empty_round_trip_ms", args[-1:]))}
+    return {**medians, "argument_ms": medians["round_trip_ms"] - medians["empty_round_trip_ms"],
+            "arguments": len(jax.tree_util.tree_leaves(args))}
+
+
 def device_ceilings() -> dict[str, float]:
     """Measured device-to-device bandwidth (bytes read + written) and dense bf16 matmul rate."""
     n = 1 << 28 if jax.default_backend() != "cpu" else 1 << 22
@@ -278,6 +289,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters,
                                           policy.gpu_compiler_options(gemms, graphs, dots)))
+        rows[-1].update(round_trip_ms((params, carried["state"], images, ids, mask, jnp.float32(0)), iters))
         rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
                                        compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
@@ -341,13 +353,13 @@ def main() -> None:
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
     print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
           f"{'layout':>9} {'median ms':>10} "
-          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6}")
+          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6} {'args ms':>7}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
               f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} "
               f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
-              f"{r['operations']:10d} {r['us_per_operation']:6.1f}")
+              f"{r['operations']:10d} {r['us_per_operation']:6.1f} {r['argument_ms']:7.3f}")
     result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))

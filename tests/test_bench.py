@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -40,6 +41,15 @@ def test_inference_bench_reports_latency_floors_and_flops():
     result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3", "--profile", "2",
                        "--dit-kernels", "xla", "reduce")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
+    from cronus_jax import policy
+    from cronus_jax.model import cronus
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+    config = CronusConfig.from_dict(model_preset("tiny"))
+    params = jax.eval_shape(cronus.inference_params, cronus.abstract_params(cronus.CronusVLA(config)))
+    state = jax.eval_shape(lambda: policy.act_init(1, config, 7, policy.InferenceSettings()))
+    step_arguments = len(jax.tree_util.tree_leaves((params, state))) + 4  # images, ids, mask, one scalar
+    assert step_arguments > 100
     # Each batch with each DiT attention, on the same weights: the same arithmetic and bytes, other kernels.
     assert [(r["variant"], r["batch"], r["dit_kernels"], r["gemms"], r["graphs"]) for r in result["rows"]] == [
         ("tiny", b, k, "cublaslt", "serial") for b in (1, 2) for k in ("xla", "reduce")]  # Policy's GPU defaults
@@ -56,6 +66,10 @@ def test_inference_bench_reports_latency_floors_and_flops():
         assert r["operations"] >= sum(r["operations_by_kind"].values()) > 0
         assert sum(r["operations_by_part"].values()) == r["operations"]
         assert r["us_per_operation"] == pytest.approx(1e3 * r["median_ms"] / r["operations"])
+        # The host's share: a trivial kernel called with every one of the step's argument buffers, and with one.
+        assert r["arguments"] == step_arguments
+        assert _positive(r["round_trip_ms"]) and _positive(r["empty_round_trip_ms"])
+        assert r["argument_ms"] == pytest.approx(r["round_trip_ms"] - r["empty_round_trip_ms"])
         # The profile's thunks are the compiled program's: each is found in its HLO and named by model part,
         # nearly as many as the count read from that HLO (which adds a kernel per loop condition), the DiT's
         # once per DDIM step and block at least.
