@@ -53,7 +53,8 @@ flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execut
 flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
 flags.DEFINE_enum("dit_kernels", "auto", list(DIT_KERNELS),
                   "the DiT attentions as XLA's matmuls, XLA's fused products and sums, Pallas kernels (GPU), "
-                  "auto (the sums up to 8 trials a batch, the matmuls past it), or cuDNN's kernel (NVIDIA GPUs)")
+                  "auto (the Pallas kernels on a GPU; elsewhere the sums up to 8 trials a batch, the matmuls past it), "
+                  "or cuDNN's kernel (NVIDIA GPUs)")
 flags.DEFINE_enum("attention", "auto", ["auto", "xla", "cudnn"],
                   "the backbone's attention: XLA's, cuDNN's (NVIDIA GPUs), or auto (cuDNN's on an NVIDIA GPU)")
 flags.DEFINE_enum("gemms", "cublaslt", ["xla", "cublaslt"], "the matmuls as cuBLASLt calls or XLA's Triton GEMMs (GPU)")

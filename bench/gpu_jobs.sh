@@ -141,19 +141,17 @@ job inf_qwen_levers 230 "" "bench/inference.py --variants qwen05b --batches 1 --
 # ... and llama7b's, whose merged q/k/v copies were 3.0 GiB a step.
 job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --layout inference stored --dots separate merged --out {out}"
-# Policy's defaults (auto attention: cuDNN's on the GPU; the "auto" DiT) at batches 1, 8 and 64; run
-# `inf_batches torch_inf` in one call for the PyTorch rows beside them.
+# Policy's defaults (auto attention: cuDNN's on the GPU; the "auto" DiT: Pallas's on the GPU) at batches 1, 8 and
+# 64; run `inf_batches torch_inf` in one call for the PyTorch rows beside them.
 job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --attention cudnn \
 --gemms cublaslt --out {out}"
 # The DiT's attentions as fused products and sums against XLA's matmuls, at each batch: where the one overtakes the
 # other is `dit.REDUCE_MAX_SEQUENCES`, "auto"'s switch (between batch 8 and 16 on one H200, 2026-12-24).
 job inf_dit_batches 420 "" "bench/inference.py --variants qwen05b --batches 1 8 12 16 32 64 --dit-kernels reduce xla \
 --attention cudnn --gemms cublaslt --out {out}"
-# cuDNN's attention in the DiT (`--dit-kernels cudnn`, not yet timed): one kernel an attention, on tensor cores, where
-# "xla" runs about 8 (batched matmuls, softmax, head transposes; 3,954 kernels a step at batch 64 against "reduce"'s
-# 2,134, compiled for an H100 on the CPU) and "reduce"'s one fused kernel grows with the batch. Beside them the Pallas
-# kernel, one small program per (sequence, head), whose cost should grow with the batch without "reduce"'s large
-# tiles; it was last timed at batch 1 (2026-12-20). Batches 8 and 64, where "reduce" and "xla" trade places.
+# The DiT's attentions four ways at batches 8 and 64, one process: on one H200 (2026-12-24) "pallas" (one small
+# program per sequence and head) took 21.64 / 102.27 ms, "cudnn" 24.79 / 103.46, "reduce" 26.09 / 125.98 and "xla"
+# 26.38 / 104.56, so the "auto" DiT is "pallas" on a GPU since.
 job inf_dit_cudnn 420 "" "bench/inference.py --variants qwen05b --batches 8 64 --dit-kernels reduce xla cudnn pallas \
 --attention cudnn --gemms cublaslt --out {out}"
 # Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's

@@ -325,7 +325,8 @@ def main() -> None:
                         help="cudnn: the backbone's attentions as cuDNN's fused kernel")
     parser.add_argument("--dit-kernels", nargs="+", default=["auto"], choices=DIT_KERNELS,
                         help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels; "
-                             "auto (Policy's default): reduce up to batch 8, xla's matmuls past it")
+                             "auto (Policy's default): pallas on a GPU; elsewhere reduce up to batch 8, xla's matmuls "
+                             "past it")
     parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
                         help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options)")
     parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,

@@ -228,10 +228,10 @@ class Policy:
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
     `attention`: the backbone's attention, "xla", "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
     as fast as XLA's at batch 1, 20% faster at batch 64) or "auto" (cuDNN's on an NVIDIA GPU in bf16, else XLA's;
-    `self.attention` is the one chosen). The defaults ("auto" DiT, which is "reduce" up to batch 8, cuBLASLt,
-    serial graphs, separate dots) were the fastest qwen05b step measured on an H100: 10.7 ms at batch 1 against
-    12.2 ms for XLA's; past batch 8 the DiT's matmuls beat "reduce" (108 against 129 ms at batch 64 on an H200,
-    `dit.REDUCE_MAX_SEQUENCES`, BENCHMARKS.md).
+    `self.attention` is the one chosen). The defaults (cuBLASLt, serial graphs, separate dots: 10.7 ms a qwen05b step
+    at batch 1 on an H100 against 12.2 ms for XLA's choices; the "auto" DiT, the Pallas kernels on a GPU: on one
+    H200 21.6 ms at batch 8 against 26.1 with "reduce" and 102.3 at 64 against 104.6 with "xla", the same at batch 1;
+    `dit.resolved_kernels`, BENCHMARKS.md) are the fastest measured.
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
     `self.params` are in the model's inference layout (`cronus.inference_params`)."""

@@ -167,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
     parser.add_argument("--dit_kernels", default="auto",
                         help="'reduce' (fused products and sums: fewer GPU kernels), 'xla' (batched matmuls), "
-                             "'pallas' (Pallas kernels, NVIDIA GPUs), 'auto' (reduce up to batch 8, else xla), or "
+                             "'pallas' (Pallas kernels, NVIDIA GPUs), 'auto' (pallas on a GPU; elsewhere reduce "
+                             "up to batch 8, else xla), or "
                              "'cudnn' (cuDNN's fused kernel, NVIDIA GPUs): how the DiT's attentions compile")
     parser.add_argument("--attention", default="auto",
                         help="the backbone's attention: 'xla', 'cudnn' (cuDNN's fused kernel, NVIDIA GPUs), or 'auto' "

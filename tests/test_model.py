@@ -481,23 +481,43 @@ def test_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params, 
     np.testing.assert_allclose(np.asarray(fused), np.asarray(reference), rtol=1e-4, atol=1e-5)
 
 
-def test_auto_dit_kernels_compile_reduce_up_to_sixteen_sequences_and_xla_past_them(tiny_config, params):
-    """`dit_kernels="auto"` (Policy's default) lowers the sampler to exactly "reduce"'s program at batch 8, whose
-    guidance makes 16 DiT sequences, and to "xla"'s at batch 9 (18): the choice is made per call from its shape,
-    so one policy compiles each batch size the faster way (BENCHMARKS.md)."""
-    from cronus_jax.model import dit
+def test_auto_dit_kernels_are_pallas_on_a_gpu_and_elsewhere_reduce_up_to_sixteen_sequences_then_xla(tiny_config,
+                                                                                                      params):
+    """`dit_kernels="auto"` (Policy's default), off a GPU, lowers the sampler to exactly "reduce"'s program at batch
+    8, whose guidance makes 16 DiT sequences, and to "xla"'s at batch 9 (18): the choice is made per call from its
+    shape. Traced for a GPU (`dit_kernels.lowering_for_gpu`, as bench/gpu_compile.py compiles for an H100) in bf16,
+    it is "pallas"'s program at both batches, the condition's keys and values in the kernel's fused layout included:
+    the fastest DiT measured on an H200 at batches 1, 8 and 64 (BENCHMARKS.md). In float32 it keeps the rule above."""
+    from cronus_jax.model import dit, dit_kernels
 
     assert dit.REDUCE_MAX_SEQUENCES == 16
     sample = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
 
+    def chunk(batch):
+        return jnp.zeros((batch, tiny_config.num_frames, tiny_config.llm.width))
+
     def program(kernels, batch):
-        chunk = jnp.zeros((batch, tiny_config.num_frames, tiny_config.llm.width))
-        return sample.lower(cronus.CronusVLA(tiny_config, dit_kernels=kernels), params, chunk).as_text()
+        return sample.lower(cronus.CronusVLA(tiny_config, dit_kernels=kernels), params, chunk(batch)).as_text()
 
     for batch, expected, other in ((8, "reduce", "xla"), (9, "xla", "reduce")):
         auto = program("auto", batch)
         assert auto == program(expected, batch), batch
         assert auto != program(other, batch), batch
+
+    # A jit of its own: the trace cache is keyed by shapes and static arguments, not by `lowering_for_gpu`.
+    sample_for_gpu = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
+
+    def traced_for_gpu(kernels, batch, dtype=jnp.bfloat16):
+        with dit_kernels.lowering_for_gpu():
+            model = cronus.CronusVLA(tiny_config, dtype, dit_kernels=kernels)
+            return str(sample_for_gpu.trace(model, params, chunk(batch)).jaxpr)
+
+    for batch, off_gpu in ((8, "reduce"), (9, "xla")):
+        auto = traced_for_gpu("auto", batch)
+        assert "pallas_call" in auto
+        assert auto == traced_for_gpu("pallas", batch), batch
+        assert auto != traced_for_gpu(off_gpu, batch), batch
+        assert traced_for_gpu("auto", batch, jnp.float32) == traced_for_gpu(off_gpu, batch, jnp.float32), batch
 
 
 @pytest.mark.parametrize("kernels", ["reduce", "pallas"])

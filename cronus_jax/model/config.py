@@ -16,8 +16,9 @@ HALF_STD = (0.5, 0.5, 0.5)
 
 PROJECTOR_KINDS = ("linear", "gelu-mlp", "fused-gelu-mlp")
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
-# How the DiT's attentions compile: XLA's batched matmuls, XLA's fused products and sums, Pallas kernels, by batch
-# size the faster of the first two (`dit.DiT`, `dit.resolved_kernels`), or cuDNN's fused attention (NVIDIA GPUs).
+# How the DiT's attentions compile: XLA's batched matmuls, XLA's fused products and sums, Pallas kernels, "auto" (the
+# Pallas kernels on a GPU, elsewhere by batch size the faster of the first two: `dit.resolved_kernels`), or cuDNN's
+# fused attention (NVIDIA GPUs).
 DIT_KERNELS = ("xla", "reduce", "pallas", "auto", "cudnn")
 
 

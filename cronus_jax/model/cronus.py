@@ -36,7 +36,8 @@ class CronusVLA(nn.Module):
     one layer per stack in the compiled program; the parameters and the results are the same either way.
     `dit_kernels`: the DiT's attentions as XLA's batched matmuls ("xla"), as XLA's fused products and sums
     ("reduce"), or as one Pallas kernel each ("pallas", `dit_kernels.py`; inference only): fewer kernels for
-    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py; "auto", by batch (`dit.resolved_kernels`); or
+    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py; "auto", "pallas" on a GPU and elsewhere by batch
+    (`dit.resolved_kernels`); or
     "cudnn", one cuDNN kernel each (NVIDIA GPUs, bf16), the DiT's matmul form without its transposes.
     `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
     `layers.REMAT_POLICIES` names; the gradients are the same either way.

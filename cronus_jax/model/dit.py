@@ -84,17 +84,25 @@ class DiTBlock(nn.Module):
         return x + Mlp(hidden, True, self.dtype, xavier, name="mlp")(norm("norm3")(x))
 
 
-# "auto" runs "reduce" up to this many DiT sequences (a policy batch of 8 with guidance's two rows each), "xla" past
-# it. On one H200 (BENCHMARKS.md, 2026-12-24), qwen05b's step with "reduce" against "xla": 18.1 / 22.4 ms at batch 1,
-# 30.7 / 32.4 at 8, 44.8 / 41.0 at 16, 128.8 / 108.3 at 64. Reduce's fused products and sums save launches, but
-# its kernels grow with the rows and at batch 64 took 20 ms a step (the profile), where matmuls take a fraction.
+# Off a GPU, "auto" runs "reduce" up to this many DiT sequences (a policy batch of 8 with guidance's two rows each),
+# "xla" past it. On one H200 (BENCHMARKS.md, 2026-12-24), qwen05b's step with "reduce" against "xla": 18.1 / 22.4 ms at
+# batch 1, 30.7 / 32.4 at 8, 44.8 / 41.0 at 16, 128.8 / 108.3 at 64: reduce's fused products and sums save launches,
+# but its kernels grow with the rows, where matmuls take a fraction.
 REDUCE_MAX_SEQUENCES = 16
 
 
-def resolved_kernels(kernels: str, sequences: int) -> str:
-    """The kernels a DiT call on `sequences` rows compiles: `kernels`, with "auto" resolved by REDUCE_MAX_SEQUENCES."""
+def resolved_kernels(kernels: str, sequences: int, head_dim: int, dtype: Dtype) -> str:
+    """The kernels a DiT call on `sequences` rows of heads of `head_dim` in `dtype` compiles: `kernels`, with "auto"
+    resolved. Where Pallas lowers to Triton (a GPU) and takes the heads, in bf16 or fp16 (in float32 Triton's dots
+    may round to TF32), "auto" is "pallas": on one H200 (BENCHMARKS.md, 2026-12-24, one process) qwen05b's step
+    took 12.28 ms with it at batch 1 against "reduce"'s 12.30, 21.6 at 8 against 24.8-26.4 for "reduce", "xla" and
+    "cudnn", and 102.3 at 64 against 103.5-126.0; llama7b's 18.9 against 20.8 at batch 1. Elsewhere (Pallas's
+    interpreter is slow) it is "reduce" up to REDUCE_MAX_SEQUENCES, "xla" past it. "pallas" has no gradient, so
+    "auto" is for inference."""
     if kernels != "auto":
         return kernels
+    if dit_kernels.lowers_to_triton() and dit_kernels.takes_head_dim(head_dim) and jnp.dtype(dtype).itemsize == 2:
+        return "pallas"
     return "reduce" if sequences <= REDUCE_MAX_SEQUENCES else "xla"
 
 
@@ -112,8 +120,8 @@ class DiT(nn.Module):
     `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
     tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block is 13 kernels a DDIM step
     compiled for an H100, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
-    interpreted off the GPU); or "auto": "reduce" for a few sequences, "xla" for many (`resolved_kernels`), each call
-    by its batch. `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
+    interpreted off the GPU); or "auto": "pallas" on a GPU, elsewhere "reduce" for a few sequences and "xla" for many,
+    each call by its batch (`resolved_kernels`). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
 
     config: DecoderConfig
     dtype: Dtype = jnp.float32
@@ -129,13 +137,14 @@ class DiT(nn.Module):
         them once for all its DDIM steps (`cronus.sample_actions`) rather than leave that to XLA, which kept
         the bias add, split and padding inside the loop (bench/gpu_compile.py)."""
         c = self.config
-        if self.kernels == "pallas":
+        pallas = resolved_kernels(self.kernels, context.shape[0], c.width // c.heads, self.dtype) == "pallas"
+        if pallas:
             context = dit_kernels.pad_tokens(context)
         kv = nn.Dense(2 * c.width, dtype=self.dtype, parent=None)
         params = self.variables["params"]
         fused = [kv.apply({"params": params[f"blocks_{i}"]["cross_attn"]["kv"]}, context.astype(self.dtype))
                  for i in range(c.depth)]
-        return tuple(fused) if self.kernels == "pallas" else tuple(split_keys_values(f, c.heads) for f in fused)
+        return tuple(fused) if pallas else tuple(split_keys_values(f, c.heads) for f in fused)
 
     def timestep_table(self, steps: int) -> jax.Array:
         """(steps, width): the embedding of every timestep 0..steps-1. A sampler embeds them once and each DDIM
@@ -151,7 +160,7 @@ class DiT(nn.Module):
         context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned; with
         `step_embeddings` (B, width), t's rows of `timestep_table`, t is not embedded again."""
         c = self.config
-        kernels = resolved_kernels(self.kernels, noisy_actions.shape[0])
+        kernels = resolved_kernels(self.kernels, noisy_actions.shape[0], c.width // c.heads, self.dtype)
         padded = kernels != "xla" and not self.is_initializing()
         if kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)

@@ -59,19 +59,29 @@ def lowering_for_gpu():
         _lowering_for_gpu = previous
 
 
+def lowers_to_triton() -> bool:
+    """Whether kernels left to choose compile for Triton here: on a GPU, or within `lowering_for_gpu`."""
+    return jax.default_backend() == "gpu" or _lowering_for_gpu
+
+
 def _mode(interpret: bool | None) -> dict[str, Any]:
     """pallas_call's execution arguments: Triton on the GPU, Pallas's interpreter elsewhere, unless forced."""
     if interpret is None:
-        interpret = jax.default_backend() != "gpu" and not _lowering_for_gpu
+        interpret = not lowers_to_triton()
     if interpret:
         return {"interpret": True}
     return {"compiler_params": pallas_triton.CompilerParams(num_warps=4, num_stages=1)}
 
 
+def takes_head_dim(head_dim: int) -> bool:
+    """Whether the kernel can take heads of this size (Triton's power-of-two and >= 16 rules)."""
+    return head_dim >= 16 and not head_dim & (head_dim - 1)
+
+
 def check_head_dim(width: int, heads: int) -> None:
-    """Raise if the kernel cannot take heads of this size (Triton's power-of-two and >= 16 rules)."""
+    """Raise if the kernel cannot take heads of this size (`takes_head_dim`)."""
     head_dim = width // heads
-    if head_dim < 16 or head_dim & (head_dim - 1):
+    if not takes_head_dim(head_dim):
         raise ValueError(f"dit_kernels='pallas' cannot run this DiT: head_dim {head_dim} (width {width} / heads "
                          f"{heads}) must be a power of two >= 16.")
 
