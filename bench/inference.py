@@ -354,7 +354,8 @@ def main() -> None:
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
     print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
           f"{'layout':>9} {'median ms':>10} "
-          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6} {'args ms':>7}")
+          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6} "
+          f"{'args ms':>7}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
               f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} "

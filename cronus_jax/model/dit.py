@@ -130,6 +130,10 @@ class DiT(nn.Module):
     scan_layers: bool = False
     kernels: str = "xla"
 
+    def kernels_for(self, sequences: int) -> str:
+        """The kernels a call on `sequences` rows compiles (`resolved_kernels`)."""
+        return resolved_kernels(self.kernels, sequences, self.config.width // self.config.heads, self.dtype)
+
     def cross_keys_values(self, context: jax.Array) -> tuple:
         """Each block's cross-attention keys and values of the condition tokens (B, C, width), in the layout
         its attention takes: (keys, values), each (B, C, heads, head_dim), for XLA's; the fused (B, C', 2 x width)
@@ -137,7 +141,7 @@ class DiT(nn.Module):
         them once for all its DDIM steps (`cronus.sample_actions`) rather than leave that to XLA, which kept
         the bias add, split and padding inside the loop (bench/gpu_compile.py)."""
         c = self.config
-        pallas = resolved_kernels(self.kernels, context.shape[0], c.width // c.heads, self.dtype) == "pallas"
+        pallas = self.kernels_for(context.shape[0]) == "pallas"
         if pallas:
             context = dit_kernels.pad_tokens(context)
         kv = nn.Dense(2 * c.width, dtype=self.dtype, parent=None)
@@ -160,7 +164,7 @@ class DiT(nn.Module):
         context's `keys_values` (`cross_keys_values`) the blocks use those and run unscanned; with
         `step_embeddings` (B, width), t's rows of `timestep_table`, t is not embedded again."""
         c = self.config
-        kernels = resolved_kernels(self.kernels, noisy_actions.shape[0], c.width // c.heads, self.dtype)
+        kernels = self.kernels_for(noisy_actions.shape[0])
         padded = kernels != "xla" and not self.is_initializing()
         if kernels == "pallas":
             dit_kernels.check_head_dim(c.width, c.heads)
