@@ -167,6 +167,10 @@ job inf_b8_parts 200 "--xla_gpu_enable_command_buffer=" "bench/inference.py --va
 # rows; off by default): `inf_batches inf_batches_split` times it against the default on one machine.
 job inf_batches_split 150 "" "bench/inference.py --variants qwen05b --batches 64 --dit-kernels reduce \
 --attention cudnn --gemms cublaslt --split-rows 4096 --out {out}"
+# The host's share at batches 1 and 8: each row's step again, closing over its weights, which JAX then hands to the
+# program as hoisted constants (prepared once) instead of checking the ~1,000 parameter buffers on every call.
+job inf_closed  300 "" "bench/inference.py --variants qwen05b --batches 1 8 --attention cudnn --gemms cublaslt \
+--closed-params --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 # torch.compile's first step takes 86-111 s a batch on an H200 (2026-12-23), so the compiled rows get a job of their
 # own: at 240 s with eager beside them, the job ended before compiled batch 64.

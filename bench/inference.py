@@ -24,14 +24,20 @@ import argparse
 import functools
 import itertools
 import json
+import os
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# --closed-params needs JAX to pass closed-over arrays as hoisted arguments of the program rather than embed them
+# in it (1 GB of weights as constants), and JAX reads that setting once, when it is imported.
+if "--closed-params" in sys.argv:
+    os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cronus_jax import policy  # noqa: E402
@@ -41,7 +47,7 @@ from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hlo_launches import executed_operations  # noqa: E402
+from hlo_launches import executed_operations, parse_computations  # noqa: E402
 from profile_trace import PROFILE_HELP, operations_by_part, profile_fields, steps_argument  # noqa: E402
 from spread import spread  # noqa: E402
 
@@ -203,11 +209,25 @@ def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens:
 
 
 def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, unroll: bool, gemms: str = "xla",
-                 graphs: str = "serial", dots: str = "separate"):
+                 graphs: str = "serial", dots: str = "separate", closed_params=None):
     """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
-    its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`policy.gpu_compiler_options`)."""
+    its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`policy.gpu_compiler_options`).
+    With `closed_params`, the step closes over them and takes (state, images, ids, mask, rng): JAX then hands them
+    to the program as hoisted constants (`constants_are_hoisted`), prepared once rather than checked every call."""
+    options = policy.gpu_compiler_options(gemms, graphs, dots)
+    if closed_params is not None:
+        return jax.jit(lambda s, x, i, m, r: policy.act_step(model, closed_params, s, x, i, m, r, settings,
+                                                             unroll=unroll), donate_argnums=(0,),
+                       compiler_options=options)
     return jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
-                   donate_argnums=(1,), compiler_options=policy.gpu_compiler_options(gemms, graphs, dots))
+                   donate_argnums=(1,), compiler_options=options)
+
+
+def constants_are_hoisted() -> bool:
+    """Whether this JAX passes a closed-over array to the program as an argument (JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS
+    set before JAX was imported) rather than embedding its values in the program."""
+    probe = jnp.arange(16, dtype=jnp.float32)
+    return "jax.const" in jax.jit(lambda x: x + probe).lower(jnp.float32(0)).as_text()
 
 
 def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, options: dict | None
@@ -226,11 +246,12 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str, str, str]] = (
                       ("xla", "auto", "cublaslt", "serial", "separate", "inference"),),
-                  profile_steps: int = 0) -> list[dict]:
+                  profile_steps: int = 0, closed_params: bool = False) -> list[dict]:
     """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, layout) of `kernel_choices`, all on
     the same random weights drawn once (the choices share one parameter tree; the "inference" layout gets it
     through `cronus.inference_params`, as `Policy` does), so a lever and its baseline are compared in one process
-    on one card."""
+    on one card. `closed_params`: each row also times the same step closing over its weights (`control_step`),
+    compiled and timed right after the row, in `closed_*` fields."""
     config = CronusConfig.from_dict(model_preset(variant))
     models = {(attention, dit_kernels, layout): cronus.CronusVLA(
         config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels,
@@ -290,11 +311,37 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters,
                                           policy.gpu_compiler_options(gemms, graphs, dots)))
         rows[-1].update(round_trip_ms((params, carried["state"], images, ids, mask, jnp.float32(0)), iters))
+        if closed_params:
+            rows[-1].update(closed_params_fields(model, settings, unroll, (gemms, graphs, dots), params, carried,
+                                                 (images, ids, mask, jax.random.key(3)), iters))
         rows[-1].update(profile_fields(lambda: run(params, images, ids, mask, jax.random.key(3)),
                                        compiled.as_text(), profile_steps))
         print(json.dumps(rows[-1]), flush=True)
     del params, layouts, stored_params
     return rows
+
+
+def closed_params_fields(model, settings, unroll: bool, kernel_options: tuple, params, carried: dict, inputs: tuple,
+                         iters: int) -> dict:
+    """The row's step closing over `params` (its weights handed over as hoisted constants): its median and spread,
+    compile seconds, the arguments it takes per call, the compiled program's parameters (the weights among them
+    unless JAX embedded them), and whether its actions are finite."""
+    step = control_step(model, settings, unroll, *kernel_options, closed_params=params)
+    start = time.perf_counter()
+    compiled = step.lower(carried["state"], *inputs).compile()
+    compile_s = time.perf_counter() - start
+
+    def run(*args):
+        carried["action"], carried["state"] = compiled(carried["state"], *args)
+        return carried["action"]
+
+    median, p10, p90 = spread(timed(run, *inputs, iters=iters))
+    entry, computations = parse_computations(compiled.as_text())
+    return {"closed_program_parameters": sum(opcode == "parameter" for _, opcode, _ in computations[entry]),
+            "closed_median_ms": 1e3 * median, "closed_p10_ms": 1e3 * p10, "closed_p90_ms": 1e3 * p90,
+            "closed_compile_s": compile_s, "closed_arguments": len(jax.tree_util.tree_leaves((carried["state"],
+                                                                                              *inputs))),
+            "closed_actions_finite": bool(jnp.all(jnp.isfinite(carried["action"])))}
 
 
 class _SetSplitRows(argparse.Action):
@@ -339,8 +386,15 @@ def main() -> None:
                         help="the parameters as Policy runs them (cronus.inference_params) or as stored")
     add_split_rows_argument(parser)
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
+    parser.add_argument("--closed-params", action="store_true",
+                        help="also time each row's step closing over its weights, which JAX then hands to the "
+                             "program as hoisted constants instead of checking ~1,000 argument buffers a call")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    if args.closed_params and not constants_are_hoisted():
+        parser.error("--closed-params needs JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 set before JAX is imported (this "
+                     "script sets it unless the environment says otherwise); without it the weights would be "
+                     "embedded in the program.")
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
@@ -348,20 +402,22 @@ def main() -> None:
     for variant in args.variants:
         choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs, args.dots,
                                          args.layout))
-        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile)
+        rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile,
+                              args.closed_params)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
     print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
           f"{'layout':>9} {'median ms':>10} "
           f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6} "
-          f"{'args ms':>7}")
+          f"{'args ms':>7} {'closed ms':>9}")
     for r in rows:
         print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
               f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} "
               f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
               f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
-              f"{r['operations']:10d} {r['us_per_operation']:6.1f} {r['argument_ms']:7.3f}")
+              f"{r['operations']:10d} {r['us_per_operation']:6.1f} {r['argument_ms']:7.3f} "
+              f"{r.get('closed_median_ms', float('nan')):9.2f}")
     result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))

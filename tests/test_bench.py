@@ -95,6 +95,31 @@ def test_inference_bench_reports_latency_floors_and_flops():
                                                     / result["ceilings"]["bandwidth_bytes_per_s"])
 
 
+def test_inference_bench_times_the_step_closing_over_its_weights_as_hoisted_constants():
+    """--closed-params: the same step, its weights closed over and handed to the program as hoisted constants, so a
+    call takes only the state and inputs; the weights stay program parameters (not embedded values)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"}
+    result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "--iters", "2", "--dit-kernels", "xla",
+                       "--closed-params", env=env)
+    (row,) = result["rows"]
+    from cronus_jax import policy
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+    config = CronusConfig.from_dict(model_preset("tiny"))
+    state_leaves = len(jax.tree_util.tree_leaves(jax.eval_shape(
+        lambda: policy.act_init(1, config, 7, policy.InferenceSettings()))))
+    assert row["closed_arguments"] == state_leaves + 4  # images, ids, mask, the key: no weights
+    # Every weight the step reads is still a parameter of the program: at least the ~1,000-minus-unused leaves.
+    assert row["closed_program_parameters"] > row["arguments"] - 50 > 100
+    assert row["closed_actions_finite"] and _positive(row["closed_median_ms"]) and _positive(row["closed_compile_s"])
+    assert row["closed_p10_ms"] <= row["closed_median_ms"] <= row["closed_p90_ms"]
+    # Told not to hoist, the bench refuses rather than embed the weights in the program.
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "inference.py"), "--config", "tiny", "--closed-params"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**env, "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS": "0"})
+    assert done.returncode == 2 and "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1" in done.stderr
+
+
 def test_spread_gives_nearest_rank_percentiles_for_any_number_of_timings():
     """bench/spread.py, the p10/p90 of every bench: one timing is its own spread; of 20 shuffled timings
     the 10th and 90th percentiles are the 3rd and 18th smallest (nearest rank, the same index each side)."""
