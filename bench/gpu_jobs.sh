@@ -167,6 +167,8 @@ job inf_b8_parts 200 "--xla_gpu_enable_command_buffer=" "bench/inference.py --va
 # rows; off by default): `inf_batches inf_batches_split` times it against the default on one machine.
 job inf_batches_split 150 "" "bench/inference.py --variants qwen05b --batches 64 --dit-kernels reduce \
 --attention cudnn --gemms cublaslt --split-rows 4096 --out {out}"
+# The host's cost of handing the weights over, per call, as arguments against closed over (hoisted constants).
+job dispatch     90 "" "bench/dispatch.py --variants qwen05b llama7b --out {out}"
 # The host's share at batches 1 and 8: each row's step again, closing over its weights, which JAX then hands to the
 # program as hoisted constants (prepared once) instead of checking the ~1,000 parameter buffers on every call.
 job inf_closed  300 "" "bench/inference.py --variants qwen05b --batches 1 8 --attention cudnn --gemms cublaslt \

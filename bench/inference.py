@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 # --closed-params needs JAX to pass closed-over arrays as hoisted arguments of the program rather than embed them
-# in it (1 GB of weights as constants), and JAX reads that setting once, when it is imported.
+# in it (1 GB of weights as constants), and JAX reads that setting once, when it is imported (policy.py).
 if "--closed-params" in sys.argv:
     os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
@@ -213,7 +213,7 @@ def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, un
     """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
     its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`policy.gpu_compiler_options`).
     With `closed_params`, the step closes over them and takes (state, images, ids, mask, rng): JAX then hands them
-    to the program as hoisted constants (`constants_are_hoisted`), prepared once rather than checked every call."""
+    to the program as hoisted constants (`policy.constants_are_hoisted`), prepared once, not checked every call."""
     options = policy.gpu_compiler_options(gemms, graphs, dots)
     if closed_params is not None:
         return jax.jit(lambda s, x, i, m, r: policy.act_step(model, closed_params, s, x, i, m, r, settings,
@@ -221,13 +221,6 @@ def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, un
                        compiler_options=options)
     return jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
                    donate_argnums=(1,), compiler_options=options)
-
-
-def constants_are_hoisted() -> bool:
-    """Whether this JAX passes a closed-over array to the program as an argument (JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS
-    set before JAX was imported) rather than embedding its values in the program."""
-    probe = jnp.arange(16, dtype=jnp.float32)
-    return "jax.const" in jax.jit(lambda x: x + probe).lower(jnp.float32(0)).as_text()
 
 
 def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, options: dict | None
@@ -391,7 +384,7 @@ def main() -> None:
                              "program as hoisted constants instead of checking ~1,000 argument buffers a call")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    if args.closed_params and not constants_are_hoisted():
+    if args.closed_params and not policy.constants_are_hoisted():
         parser.error("--closed-params needs JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 set before JAX is imported (this "
                      "script sets it unless the environment says otherwise); without it the weights would be "
                      "embedded in the program.")

@@ -61,6 +61,20 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     return options
 
 
+# Set before JAX is imported (JAX reads it then), this makes JAX hand an array that a jitted function closes over to
+# the program as an argument prepared once, rather than embed its values in the program: JAX's announced default
+# (docs.jax.dev, internals/constants). `python -m cronus_jax.serve` and bench/inference.py set it.
+HOIST_CONSTANTS_ENV = "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"
+
+
+@functools.cache
+def constants_are_hoisted() -> bool:
+    """Whether this process's JAX hands closed-over arrays to the program as hoisted arguments (HOIST_CONSTANTS_ENV
+    was set when JAX was imported), so that a step may close over its weights without embedding them."""
+    probe = jnp.arange(16, dtype=jnp.float32)
+    return "jax.const" in jax.jit(lambda x: x + probe).lower(jnp.float32(0)).as_text()
+
+
 def check_cudnn_here(flag: str, value: str, instead: str) -> None:
     """`flag=value` where "cudnn" is named on a process without a GPU: a clear error, where compiling would fail
     with a lowering error that names neither."""
@@ -234,7 +248,10 @@ class Policy:
     `dit.resolved_kernels`, BENCHMARKS.md) are the fastest measured.
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
-    `self.params` are in the model's inference layout (`cronus.inference_params`)."""
+    `self.params` are in the model's inference layout (`cronus.inference_params`), bound to the step when the policy
+    is made: where JAX hoists closed-over constants (`constants_are_hoisted`), the step closes over them, so that a
+    call hands over only the state and inputs instead of the ~1,000 weight buffers (BENCHMARKS.md, "the host's
+    share"); elsewhere they are its first argument, since JAX would embed closed-over weights in the program."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
@@ -249,12 +266,27 @@ class Policy:
         self.attention = policy_attention(attention, dtype, config.backbone_head_dims)
         self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)
-        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cronus.inference_params(params))
         self.rng = jax.random.key(seed)
         self.bounds = action_bounds(statistics, config.decoder.action_dim)
         self.compiler_options = gpu_compiler_options(gemms, graphs)
-        self._step = jax.jit(self._pure_step, compiler_options=self.compiler_options)
+        self.closes_over_params = constants_are_hoisted()
+        self._step_taking_params = jax.jit(self._pure_step, compiler_options=self.compiler_options)
+        self.params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), cronus.inference_params(params))
         self.reset()
+
+    @property
+    def params(self) -> Any:
+        """The weights, in the model's inference layout; setting them binds the step to the new ones."""
+        return self._params
+
+    @params.setter
+    def params(self, params: Any) -> None:
+        self._params = params
+        if self.closes_over_params:  # a new program's trace, whose hoisted constants are these weights
+            self._step = jax.jit(lambda *inputs: self._pure_step(params, *inputs),
+                                 compiler_options=self.compiler_options)
+        else:
+            self._step = functools.partial(self._step_taking_params, params)
 
     @classmethod
     def load(cls, bundle: str | Path, **kwargs) -> "Policy":
@@ -321,7 +353,7 @@ class Policy:
         self.instructions = instructions
         ids, mask = self.prompt(instructions)
         rng = jax.random.fold_in(self.rng, self.steps)
-        action, self.state = self._step(self.params, self.state, jnp.asarray(images), jnp.asarray(ids),
+        action, self.state = self._step(self.state, jnp.asarray(images), jnp.asarray(ids),
                                         jnp.asarray(mask), rng)
         self.steps += 1
         action = np.asarray(action)

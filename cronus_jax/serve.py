@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import http.client
 import json
+import os
 import sys
 import threading
 import time
@@ -190,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                              attention=args.attention, gemms=args.gemms, graphs=args.graphs)
         server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
                                                             "image_size": policy.config.image_size,
-                                                            "settings": dataclasses.asdict(policy.settings)})
+                                                            "settings": dataclasses.asdict(policy.settings),
+                                                            "weights_closed_over": policy.closes_over_params})
     except (FileNotFoundError, ValueError) as e:  # ConfigError (bad settings) is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -203,4 +205,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # Before JAX is imported, so that the policy's step closes over its weights (policy.HOIST_CONSTANTS_ENV).
+    os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
     sys.exit(main())

@@ -120,6 +120,16 @@ def test_inference_bench_times_the_step_closing_over_its_weights_as_hoisted_cons
     assert done.returncode == 2 and "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1" in done.stderr
 
 
+def test_dispatch_bench_times_the_weights_as_arguments_and_closed_over():
+    """bench/dispatch.py: a call reading every weight, the weights handed over as arguments or closed over (hoisted, so
+    still every one a program parameter, not embedded values), and with none."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"}
+    (row,) = run_bench("dispatch.py", "--variants", "tiny", "--iters", "20", "--groups", "2", env=env)["rows"]
+    assert row["closed_program_parameters"] == row["weight_leaves"] > 100
+    assert all(_positive(row[k]) for k in ("arguments_ms", "closed_ms", "no_weights_ms"))
+    assert row["saved_ms"] == pytest.approx(row["arguments_ms"] - row["closed_ms"])
+
+
 def test_spread_gives_nearest_rank_percentiles_for_any_number_of_timings():
     """bench/spread.py, the p10/p90 of every bench: one timing is its own spread; of 20 shuffled timings
     the 10th and 90th percentiles are the 3rd and 18th smallest (nearest rank, the same index each side)."""

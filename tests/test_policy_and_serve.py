@@ -1,6 +1,11 @@
 """Export -> bundle -> Policy, the adaptive ensemble, unnormalisation, and the localhost server."""
 
+import json
+import os
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +16,8 @@ from cronus_jax import actions as act
 from cronus_jax.policy import Policy
 from cronus_jax.serve import PolicyClient, make_server
 from cronus_jax.weights import store
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_ensemble_matches_the_release_rule():
@@ -126,6 +133,30 @@ def test_server_round_trip_equals_the_in_process_policy(bundle):
     finally:
         server.shutdown()
         server.server_close()
+
+
+def test_served_policy_closes_over_its_weights_and_acts_as_the_in_process_one(bundle, tmp_path):
+    """`python -m cronus_jax.serve` has JAX hoist closed-over constants, so its step closes over the weights and a call
+    hands over only the state and inputs; it acts exactly as an in-process Policy that hands them over as arguments
+    (this process imported JAX without that setting)."""
+    local = Policy.load(bundle)
+    assert not local.closes_over_params
+    env = {k: v for k, v in os.environ.items() if k != "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"}
+    with open(tmp_path / "stderr", "w") as stderr:  # a file, not a pipe that JAX's logging could fill and block
+        server = subprocess.Popen([sys.executable, "-m", "cronus_jax.serve", "--bundle", str(bundle), "--port", "0"],
+                                  cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True)
+    try:
+        line = server.stdout.readline()
+        assert line, (tmp_path / "stderr").read_text()[-3000:]
+        client = PolicyClient(port=int(json.loads(line)["serving"].rsplit(":", 1)[1]), timeout=600)
+        assert client.health()["model"]["weights_closed_over"] is True
+        for frame in _frames(2, seed=4):
+            want = local.step(frame, "put the spoon on the towel")
+            got, _ = client.act(frame, "put the spoon on the towel")
+            np.testing.assert_array_equal(got.astype(np.float32), want.astype(np.float32))
+    finally:
+        server.terminate()
+        server.wait(timeout=60)
 
 
 def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
