@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 
-# Read by JAX once, when it is imported (policy.HOIST_CONSTANTS_ENV).
+# Read by JAX once, when it is imported (policy.constants_are_hoisted).
 os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
 import argparse  # noqa: E402

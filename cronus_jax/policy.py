@@ -61,16 +61,12 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     return options
 
 
-# Set before JAX is imported (JAX reads it then), this makes JAX hand an array that a jitted function closes over to
-# the program as an argument prepared once, rather than embed its values in the program: JAX's announced default
-# (docs.jax.dev, internals/constants). `python -m cronus_jax.serve` and bench/inference.py set it.
-HOIST_CONSTANTS_ENV = "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"
-
-
 @functools.cache
 def constants_are_hoisted() -> bool:
-    """Whether this process's JAX hands closed-over arrays to the program as hoisted arguments (HOIST_CONSTANTS_ENV
-    was set when JAX was imported), so that a step may close over its weights without embedding them."""
+    """Whether this process's JAX hands an array that a jitted function closes over to the program as an argument
+    prepared once, rather than embedding its values in the program, so that a step may close over its weights.
+    It does where JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 was set when JAX was imported (JAX reads it then; JAX's
+    announced default, docs.jax.dev internals/constants); `python -m cronus_jax.serve` and the benches set it."""
     probe = jnp.arange(16, dtype=jnp.float32)
     return "jax.const" in jax.jit(lambda x: x + probe).lower(jnp.float32(0)).as_text()
 
@@ -248,10 +244,10 @@ class Policy:
     `dit.resolved_kernels`, BENCHMARKS.md) are the fastest measured.
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
-    `self.params` are in the model's inference layout (`cronus.inference_params`), bound to the step when the policy
-    is made: where JAX hoists closed-over constants (`constants_are_hoisted`), the step closes over them, so that a
-    call hands over only the state and inputs instead of the ~1,000 weight buffers (BENCHMARKS.md, "the host's
-    share"); elsewhere they are its first argument, since JAX would embed closed-over weights in the program."""
+    `self.params` are in the model's inference layout (`cronus.inference_params`), bound to the step whenever they
+    are set: where JAX hoists closed-over constants (`constants_are_hoisted`), the step closes over them, so that a
+    call hands over only the state and inputs instead of the ~1,000 weight buffers (BENCHMARKS.md, "the weights
+    handed to the step"); elsewhere they are its first argument, since JAX would embed closed-over weights."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),

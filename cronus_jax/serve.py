@@ -205,6 +205,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Before JAX is imported, so that the policy's step closes over its weights (policy.HOIST_CONSTANTS_ENV).
+    # Before JAX is imported, so that the policy's step closes over its weights (policy.constants_are_hoisted).
     os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
     sys.exit(main())
