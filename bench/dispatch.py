@@ -33,8 +33,7 @@ from cronus_jax.model.config import CronusConfig  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hlo_launches import parse_computations  # noqa: E402
-from inference import timed  # noqa: E402
+from inference import program_parameters, timed  # noqa: E402
 from spread import spread  # noqa: E402
 
 
@@ -47,11 +46,6 @@ def zero_inference_params(variant: str):
 
 def read_every_leaf(params) -> jax.Array:
     return sum(leaf.reshape(-1)[0].astype(jnp.float32) for leaf in jax.tree_util.tree_leaves(params))
-
-
-def program_parameters(compiled) -> int:
-    entry, computations = parse_computations(compiled.as_text())
-    return sum(opcode == "parameter" for _, opcode, _ in computations[entry])
 
 
 def dispatch_row(variant: str, iters: int, groups: int) -> dict:

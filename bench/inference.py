@@ -314,6 +314,12 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
     return rows
 
 
+def program_parameters(compiled) -> int:
+    """The compiled program's entry parameters: every buffer a call hands it, hoisted constants included."""
+    entry, computations = parse_computations(compiled.as_text())
+    return sum(opcode == "parameter" for _, opcode, _ in computations[entry])
+
+
 def closed_params_fields(model, settings, unroll: bool, kernel_options: tuple, params, carried: dict, inputs: tuple,
                          iters: int) -> dict:
     """The row's step closing over `params` (its weights handed over as hoisted constants): its median and spread,
@@ -329,8 +335,7 @@ def closed_params_fields(model, settings, unroll: bool, kernel_options: tuple, p
         return carried["action"]
 
     median, p10, p90 = spread(timed(run, *inputs, iters=iters))
-    entry, computations = parse_computations(compiled.as_text())
-    return {"closed_program_parameters": sum(opcode == "parameter" for _, opcode, _ in computations[entry]),
+    return {"closed_program_parameters": program_parameters(compiled),
             "closed_median_ms": 1e3 * median, "closed_p10_ms": 1e3 * p10, "closed_p90_ms": 1e3 * p90,
             "closed_compile_s": compile_s, "closed_arguments": len(jax.tree_util.tree_leaves((carried["state"],
                                                                                               *inputs))),
@@ -381,7 +386,8 @@ def main() -> None:
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--closed-params", action="store_true",
                         help="also time each row's step closing over its weights, which JAX then hands to the "
-                             "program as hoisted constants instead of checking ~1,000 argument buffers a call")
+                             "program as hoisted constants instead of checking ~1,000 argument buffers a call (JAX "
+                             "then hoists closed-over constants in every row's program)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     if args.closed_params and not policy.constants_are_hoisted():
