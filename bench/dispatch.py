@@ -27,13 +27,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax import policy  # noqa: E402
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import CronusConfig  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import program_parameters, timed  # noqa: E402
+from inference import program_parameters, require_hoisted_constants, timed  # noqa: E402
 from spread import spread  # noqa: E402
 
 
@@ -75,10 +74,7 @@ def main() -> None:
     parser.add_argument("--groups", type=int, default=5)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    if not policy.constants_are_hoisted():
-        parser.error("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 must be set before JAX is imported (this script sets it "
-                     "unless the environment says otherwise); without it the closed-over weights would be embedded "
-                     "in the program.")
+    require_hoisted_constants(parser, "bench/dispatch.py")
     device = jax.devices()[0]
     rows = [dispatch_row(variant, args.iters, args.groups) for variant in args.variants]
     print(f"\n{'variant':8} {'leaves':>7} {'as arguments ms':>16} {'closed over ms':>15} {'no weights ms':>14} "

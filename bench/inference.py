@@ -342,6 +342,15 @@ def closed_params_fields(model, settings, unroll: bool, kernel_options: tuple, p
             "closed_actions_finite": bool(jnp.all(jnp.isfinite(carried["action"])))}
 
 
+def require_hoisted_constants(parser: argparse.ArgumentParser, what: str) -> None:
+    """Stop with a usage error unless JAX hoists closed-over constants, without which closed-over weights would be
+    embedded in the program."""
+    if not policy.constants_are_hoisted():
+        parser.error(f"{what} needs JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 set before JAX is imported (this script sets "
+                     "it unless the environment says otherwise); without it the weights would be embedded in the "
+                     "program.")
+
+
 class _SetSplitRows(argparse.Action):
     """Sets `layers.SPLIT_PROJECTION_ROWS` as the flag is parsed, before anything is traced."""
 
@@ -390,10 +399,8 @@ def main() -> None:
                              "then hoists closed-over constants in every row's program)")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
-    if args.closed_params and not policy.constants_are_hoisted():
-        parser.error("--closed-params needs JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 set before JAX is imported (this "
-                     "script sets it unless the environment says otherwise); without it the weights would be "
-                     "embedded in the program.")
+    if args.closed_params:
+        require_hoisted_constants(parser, "--closed-params")
     ceilings = device_ceilings()
     device = jax.devices()[0]
     print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
