@@ -73,10 +73,13 @@ job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stag
 # cuDNN's attention at batch 64 (0.572 s on an H200, 2026-12-21, 4% idle) with command buffers over every kind.
 job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 64 --attention cudnn --profile 2 --out {out}"
-# The largest post-training batch on an H100 with cuDNN's attention (planned 61.0 GiB), no profile: JAX's side of the
-# comparison with torch_train_compile. 121 s to draw and compile on one H200 (2026-12-23), over 200 s on another
-# (2026-12-24, no row), hence 300 s.
+# The largest post-training batch on an H200 with cuDNN's attention, no profile: JAX's side of the comparison with
+# torch_train_compile. 121 s to draw and compile on one H200 (2026-12-23), over 200 s on another (2026-12-24, no row),
+# hence 300 s. On an H100 it planned 61.0 GiB compiled on the CPU, but ran out of memory (2026-12-24, a 53.26 GiB
+# allocation): there train_fit_h100 and torch_train_compile_h100, at batch 48, are the pair.
 job train_fit 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
+--attention cudnn --out {out}"
+job train_fit_h100 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 48 \
 --attention cudnn --out {out}"
 # train_fit with each ViT's q, k and v from three matmuls (layers.SPLIT_PROJECTION_ROWS at 4,096 rows; off by
 # default). On an H200 (2026-12-23) it had not compiled after 200 s, where train_fit compiled in 121 s.
@@ -189,6 +192,8 @@ job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --
 # train_fit in the call before it on the same warm machine (their limits sum past a call's 600 s), both sides of #8's
 # training comparison.
 job torch_train_compile 420 "" "bench/torch_baseline.py --train --train_batches 64 --modes compile --out {out}"
+# At train_fit_h100's batch: its first step compiled in 271 s on an H100 (2026-12-24).
+job torch_train_compile_h100 420 "" "bench/torch_baseline.py --train --train_batches 48 --modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"
