@@ -187,6 +187,16 @@ def test_bridge_same_key_gives_bit_identical_states_and_brax_wrappers_work(bridg
     # reset(rng) without a trial draws one of the suite's trials.
     assert set(np.asarray(a[0].info["trial_id"])) <= set(range(96))
     assert a[0].obs["proprio"].shape == (2, 8)
+    # reset computes the poses alone (env.poses), not mjx.forward: its poses are forward's, and the first step
+    # from it is bit for bit the step from a fully forwarded state, since mjx.step recomputes the rest.
+    data = a[0].pipeline_state.data
+    forwarded = jax.jit(jax.vmap(lambda d: mjx.forward(bridge_env.model, d)))(data)
+    for name in ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat"):
+        np.testing.assert_allclose(getattr(data, name), getattr(forwarded, name), atol=1e-6, err_msg=name)
+    assert not np.array_equal(np.asarray(data.qacc), np.asarray(forwarded.qacc))  # forward did compute more
+    full = step(a[0].replace(pipeline_state=a[0].pipeline_state.replace(data=forwarded)), action)
+    for x, y in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(a[1])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def _expert_or_random(env):

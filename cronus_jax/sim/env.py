@@ -33,6 +33,15 @@ from cronus_jax.sim import control, render
 from cronus_jax.sim.robots import Robot
 
 
+def poses(model: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The poses a reset observes (bodies, geoms, sites, cameras, lights) from ``qpos`` and the mocap bodies.
+
+    Not ``mjx.forward``: contacts, constraints and dynamics are what every ``mjx.step`` computes afresh from
+    ``qpos`` and ``qvel`` before it integrates, so the first step is the same without them, and skipping them
+    halves the physics a compiled rollout holds (its reset and its step each had a whole ``forward``)."""
+    return mjx.camlight(model, mjx.com_pos(model, mjx.kinematics(model, d)))
+
+
 @struct.dataclass
 class State:
     """brax.envs.base.State's fields."""
@@ -128,7 +137,7 @@ class ManipulationEnv:
             trial = self.trial(jax.random.randint(pick, (), 0, self.num_trials))
         qpos, mocap_pos, mocap_quat = self.task.place(self._qpos0, *self._mocap0, trial)
         d = self._data0.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
-        d = mjx.forward(self.model, d)
+        d = poses(self.model, d)
         cs = control.init_control(self.controller, d)
         d = control.set_ctrl(self.controller, d, cs)
         zero = jnp.zeros((), bool)
