@@ -34,7 +34,7 @@ from cronus_jax.sim.robots import Robot
 
 
 def poses(model: mjx.Model, d: mjx.Data) -> mjx.Data:
-    """The poses a reset observes (bodies, geoms, sites, cameras, lights) from ``qpos`` and the mocap bodies.
+    """The poses a reset observes (bodies, geoms, sites, cameras) from ``qpos`` and the mocap bodies.
 
     Not ``mjx.forward``: contacts, constraints and dynamics are what every ``mjx.step`` computes afresh from
     ``qpos`` and ``qvel`` before it integrates, so the first step is the same without them, and skipping them
