@@ -112,8 +112,8 @@ job inf_reduce  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-
 job train_remat_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 # train_remat_fit's batch 64 with cuDNN's attention: the H100 fits only 48 without remat. With XLA's attention, remat
-# at 64 took 0.806 s on an H200 (2026-12-24), 1.41x cuDNN's 0.572 s without remat there; batch 96 did not compile in
-# the 500 s.
+# at 64 took 0.806 s on one H200 (2026-12-24), against 0.572 s for cuDNN's without remat on another (2026-12-21);
+# batch 96 did not compile in the 500 s.
 job train_remat_cudnn_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
