@@ -116,6 +116,14 @@ job train_remat_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --
 # batch 96 did not compile in the 500 s.
 job train_remat_cudnn_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
+# The same at batch 96 (0.940 s, 62.8 GiB on an H100, 2026-12-24), and stage 1 with cuDNN's attention at 96.
+job train_remat_cudnn_96 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 96 \
+--attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
+job train_pre_remat_cudnn_96 280 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
+--attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
+# train_remat_cudnn_96 with cuBLAS's algorithms autotuned (Triton's GEMMs still off): the H100's last lever on MFU.
+job train_remat_cudnn_autotune 360 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
+--stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
 job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
@@ -181,6 +189,9 @@ job dispatch     90 "" "bench/dispatch.py --variants qwen05b llama7b --out {out}
 # program as hoisted constants (prepared once) instead of checking the ~1,000 parameter buffers on every call.
 job inf_closed  300 "" "bench/inference.py --variants qwen05b --batches 1 8 --attention cudnn --gemms cublaslt \
 --closed-params --out {out}"
+# Policy's defaults at batch 1 under the profiler: how much of the step the card itself is busy (busy_ms), on an H100.
+job inf_profile 150 "" "bench/inference.py --variants qwen05b --batches 1 --attention cudnn --gemms cublaslt \
+--profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 # torch.compile's first step takes 86-111 s a batch on an H200 (2026-12-23), so the compiled rows get a job of their
 # own: at 240 s with eager beside them, the job ended before compiled batch 64.

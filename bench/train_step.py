@@ -7,13 +7,14 @@ device arrays, at several per-device batch sizes.
     python bench/train_step.py --variant qwen05b --batches 16 32 --remat --remat-policy dots_with_no_batch_dims_saveable
 
 Reports the step's compilation time, the median step time, samples/s, the step's matmul FLOPs counted from
-the weights (XLA's count beside it), MFU against the measured bf16 matmul rate (and against the card's
-nominal dense bf16 peak, if given with --peak-tflops), and memory: the measured peak (GPU) beside what XLA's
-buffer assignment plans for the compiled step before it runs (on the CPU that plan does not show what remat
-saves; `bench/train_memory.py` counts it). `--remat --remat-policy` trades memory for recomputation.
+the weights (XLA's count beside it), MFU against the measured bf16 matmul rate and against the card's
+nominal dense bf16 peak (known for the cards in NOMINAL_BF16_TFLOPS, or given with --peak-tflops), and
+memory: the measured peak (GPU) beside what XLA's buffer assignment plans for the compiled step before it
+runs (on the CPU that plan does not show what remat saves; `bench/train_memory.py` counts it). `--remat --remat-policy` trades memory for recomputation.
 `--profile N` also traces N steps and splits their device time by model part, forward and backward, and
 kernel kind (bench/profile_trace.py).
-The last line printed is the whole result as one JSON object.
+The last line printed is the whole result as one JSON object. Running out of memory ends the sweep at the
+largest batch that fits; any other failure, or no batch measured at all, exits non-zero.
 """
 
 from __future__ import annotations
@@ -39,6 +40,15 @@ from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  #
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.sharding import put_batch  # noqa: E402
+
+# Dense bf16 tensor-core peaks from the vendors' data sheets (SXM parts), by `device_kind`.
+NOMINAL_BF16_TFLOPS = {"NVIDIA H100 80GB HBM3": 989.4, "NVIDIA H200": 989.4, "NVIDIA A100-SXM4-80GB": 312.0}
+
+
+def is_out_of_memory(error: Exception) -> bool:
+    """XLA's allocation failures (at compile or at run time), the one error that ends a batch sweep normally."""
+    text = str(error)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
 TEXT_TOKENS = 64  # prompt (and, at stage 1, action) tokens of the synthetic batch
@@ -108,13 +118,15 @@ def main() -> None:
                         help="every layer stack (both ViTs, the LLM, the DiT) at this depth: compile-time scaling")
     parser.add_argument("--attention", default="xla", choices=ATTENTION_IMPLEMENTATIONS)
     add_split_rows_argument(parser)
-    parser.add_argument("--peak-tflops", type=float, default=None)
+    parser.add_argument("--peak-tflops", type=float, default=None,
+                        help="the card's nominal dense bf16 TFLOP/s, for cards NOMINAL_BF16_TFLOPS does not know")
     parser.add_argument("--profile", type=steps_argument, default=0, metavar="STEPS", help=PROFILE_HELP)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
     print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
-    rows = []
+    nominal_tflops = args.peak_tflops or NOMINAL_BF16_TFLOPS.get(jax.devices()[0].device_kind)
+    rows, failure = [], None
     for batch in args.batches:
         config = bench_config(args.variant, args.stage, batch * jax.device_count(), args.scan_layers,
                               args.remat_policy if args.remat else None, args.attention)
@@ -141,8 +153,10 @@ def main() -> None:
                 return metrics["loss"]
 
             times = timed(step, data, warmup=2, iters=args.iters)
-        except Exception as e:  # out of memory marks the largest batch that fits
-            print(json.dumps({"batch": batch, "error": type(e).__name__, "message": str(e)[:300]}), flush=True)
+        except Exception as e:
+            failure = {"batch": batch, "error": type(e).__name__, "message": str(e)[:300],
+                       "out_of_memory": is_out_of_memory(e)}
+            print(json.dumps(failure), flush=True)
             break
         median = statistics.median(times)
         row = {"variant": args.variant, "stage": args.stage, "per_device_batch": batch, "attention": args.attention,
@@ -152,21 +166,26 @@ def main() -> None:
                "samples_per_s": config.data.batch_size / median, "flops": flops, "xla_flops": xla_flops,
                "mfu_measured_peak": flops / median / ceilings["bf16_flops_per_s"],
                "peak_memory_gib": peak_memory_gib(), "compiled_memory_gib": compiled_memory_gib(memory)}
-        if args.peak_tflops:
-            row["mfu_nominal_peak"] = flops / median / (args.peak_tflops * 1e12)
+        if nominal_tflops:
+            row["mfu_nominal_peak"] = flops / median / (nominal_tflops * 1e12)
         row.update(profile_fields(lambda: step(data), compiled.as_text(), args.profile))
         rows.append(row)
         print(json.dumps(row), flush=True)
         del state
         holder.clear()
-    print(f"\n{'variant':8} {'stage':10} {'batch':>5} {'median s':>9} {'samples/s':>10} {'MFU':>6} {'peak GiB':>9}")
+    print(f"\n{'variant':8} {'stage':10} {'batch':>5} {'median s':>9} {'samples/s':>10} {'MFU':>6} {'nominal':>7} "
+          f"{'peak GiB':>9}")
     for r in rows:
+        nominal = f"{r['mfu_nominal_peak']:7.1%}" if "mfu_nominal_peak" in r else f"{'n/a':>7}"
         print(f"{r['variant']:8} {r['stage']:10} {r['per_device_batch']:5d} {r['median_s']:9.4f} "
-              f"{r['samples_per_s']:10.1f} {r['mfu_measured_peak']:6.1%} {gib(r['peak_memory_gib']):>9}")
-    result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
+              f"{r['samples_per_s']:10.1f} {r['mfu_measured_peak']:6.1%} {nominal} {gib(r['peak_memory_gib']):>9}")
+    result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "ceilings": ceilings,
+              "nominal_bf16_tflops": nominal_tflops, "rows": rows, "failure": failure}
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result), flush=True)
+    if failure and not (failure["out_of_memory"] and rows):
+        sys.exit(f"train_step: batch {failure['batch']} failed with {failure['error']}: {failure['message']}")
 
 
 if __name__ == "__main__":

@@ -720,3 +720,18 @@ def test_gpu_jobs_name_existing_scripts_and_flags():
             assert f'"{flag}"' in source, f"{line}: {script} has no {flag}"
     unknown = subprocess.run(["bash", str(ROOT / "bench" / "gpu_jobs.sh"), "nope"], capture_output=True, text=True)
     assert unknown.returncode == 2 and "unknown job 'nope'" in unknown.stderr
+
+
+def test_train_step_bench_exits_non_zero_and_names_the_batch_when_no_batch_is_measured(monkeypatch):
+    """A failure other than running out of memory (here cuDNN's attention asked for on a CPU) is not a result:
+    the bench says which batch failed and why, and exits non-zero, so a GPU job is not reported as done."""
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "train_step.py"), "--config", "tiny", "--batches", "2",
+                           "--attention", "cudnn"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0
+    assert "batch 2 failed with ConfigError" in done.stderr and "cudnn" in done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["rows"] == [] and result["failure"]["out_of_memory"] is False
+    monkeypatch.syspath_prepend(str(ROOT / "bench"))
+    import train_step
+    assert train_step.is_out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 5 GiB"))
+    assert not train_step.is_out_of_memory(RuntimeError("Unsupported sequence length Q 261, KV 261"))
