@@ -10,9 +10,9 @@ Reports the step's compilation time, the median step time, samples/s, the step's
 the weights (XLA's count beside it), MFU against the measured bf16 matmul rate and against the card's
 nominal dense bf16 peak (known for the cards in NOMINAL_BF16_TFLOPS, or given with --peak-tflops), and
 memory: the measured peak (GPU) beside what XLA's buffer assignment plans for the compiled step before it
-runs (on the CPU that plan does not show what remat saves; `bench/train_memory.py` counts it). `--remat --remat-policy` trades memory for recomputation.
-`--profile N` also traces N steps and splits their device time by model part, forward and backward, and
-kernel kind (bench/profile_trace.py).
+runs (on the CPU that plan does not show what remat saves; `bench/train_memory.py` counts it).
+`--remat --remat-policy` trades memory for recomputation. `--profile N` also traces N steps and splits their
+device time by model part, forward and backward, and kernel kind (bench/profile_trace.py).
 The last line printed is the whole result as one JSON object. Running out of memory ends the sweep at the
 largest batch that fits; any other failure, or no batch measured at all, exits non-zero.
 """
