@@ -235,6 +235,7 @@ for name in "$@"; do
   # Training jobs may use 95% of the card; the others keep JAX's default share, which leaves PyTorch's jobs room.
   case $name in train_*|scal*) fraction=0.95 ;; *) fraction=0.75 ;; esac
   # Only the current name: given both, jax 0.11's CUDA plugin refuses to start and JAX falls back to the CPU.
+  unset XLA_PYTHON_CLIENT_MEM_FRACTION
   export XLA_CLIENT_MEM_FRACTION=$fraction
   XLA_FLAGS="${flags[$name]}" timeout "${limit[$name]}" python ${command[$name]//\{out\}/$results/$name.json} \
     > "$results/$name.log" 2>&1
