@@ -124,6 +124,11 @@ job train_pre_remat_cudnn_96 280 "$no_autotune" "bench/train_step.py --variant q
 # train_remat_cudnn_96 with cuBLAS's algorithms autotuned (Triton's GEMMs still off): the H100's last lever on MFU.
 job train_remat_cudnn_autotune 360 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
+# train_remat_cudnn_autotune (0.917 s, 39.9% of nominal on an H100, fiftieth session) with each layer also keeping
+# cuDNN's attention forward's outputs, so the backward pass does not rerun it; then batch 112 if that fits.
+job train_fa_autotune 560 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
+--stage post_train --batches 96 112 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable \
+--out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
 job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"

@@ -112,3 +112,31 @@ def test_remat_changes_nothing_but_memory(tiny_config):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match=r"remat 'dots'; expected True, False or one of \('nothing_saveable'"):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, remat="dots"), jax.random.key(0)))
+
+
+def test_fused_attention_policy_keeps_cudnn_attention_forward_out_of_the_backward_pass(tiny_config):
+    """remat "dots_and_fused_attention_saveable" with cuDNN's attention, traced on the CPU: the step runs cuDNN's
+    attention forward kernel as often as without remat, where "dots_with_no_batch_dims_saveable" reruns it once more
+    in every backbone layer's backward pass (compiled for an H100, BENCHMARKS.md counts the same)."""
+    import sys
+    from pathlib import Path
+
+    from cronus_jax.model import cronus
+    from cronus_jax.model.layers import FUSED_ATTENTION_FORWARD
+    from cronus_jax.train.state import loss_and_metrics
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from train_step import synthetic_batch
+
+    batch = jax.eval_shape(lambda: synthetic_batch("pretrain", tiny_config, 2))
+
+    def forward_kernels(remat):
+        model = cronus.CronusVLA(tiny_config, jnp.bfloat16, remat=remat, attention_impl="cudnn")
+        params = jax.eval_shape(lambda: cronus.init_params(model, jax.random.key(0)))
+        loss = lambda p, b: loss_and_metrics(model, "pretrain", p, b, jax.random.key(1))[0]  # noqa: E731
+        return str(jax.make_jaxpr(jax.grad(loss))(params, batch)).count(f" {FUSED_ATTENTION_FORWARD}[")
+
+    plain = forward_kernels(False)
+    assert plain > 0
+    assert forward_kernels("dots_and_fused_attention_saveable") == plain
+    assert forward_kernels("dots_with_no_batch_dims_saveable") > plain

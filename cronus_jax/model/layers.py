@@ -36,11 +36,32 @@ def resolve_attention(choice: str, device: jax.Device, dtype: Any, head_dims: Se
     heads_fit = all(d % 8 == 0 and d <= 128 for d in head_dims)
     return "cudnn" if nvidia and half and heads_fit else "xla"
 
-# What a rematerialised layer keeps for the backward pass, as names in `jax.checkpoint_policies`:
-# "nothing_saveable" (what `remat=True` means) recomputes the whole layer; "dots_with_no_batch_dims_saveable"
-# keeps its weight matmuls' outputs and recomputes norms, activations and attention; "dots_saveable" also
-# keeps the attention matmuls'.
-REMAT_POLICIES = ("nothing_saveable", "dots_with_no_batch_dims_saveable", "dots_saveable")
+# What a rematerialised layer keeps for the backward pass: "nothing_saveable" (what `remat=True` means)
+# recomputes the whole layer; "dots_with_no_batch_dims_saveable" keeps its weight matmuls' outputs and recomputes
+# norms, activations and attention; "dots_and_fused_attention_saveable" also keeps cuDNN's fused attention's
+# outputs (below); "dots_saveable" keeps every matmul's, the attention ones of XLA's attention too.
+REMAT_POLICIES = ("nothing_saveable", "dots_with_no_batch_dims_saveable", "dots_and_fused_attention_saveable",
+                  "dots_saveable")
+# The primitive cuDNN's attention runs forward (jax.nn.dot_product_attention, implementation="cudnn").
+FUSED_ATTENTION_FORWARD = "dot_product_attention_fwd_wrapper"
+
+
+def dots_and_fused_attention_saveable(primitive: Any, *args: Any, **params: Any) -> bool:
+    """A `jax.checkpoint` policy: keep the weight matmuls' outputs and cuDNN's fused attention forward's (its
+    output and softmax statistics, which its backward kernel reads). Otherwise the backward pass reruns that
+    forward kernel in every layer; keeping its output costs one activation per layer. With XLA's attention it is
+    "dots_with_no_batch_dims_saveable"."""
+    return (primitive.name == FUSED_ATTENTION_FORWARD
+            or jax.checkpoint_policies.dots_with_no_batch_dims_saveable(primitive, *args, **params))
+
+
+def remat_policy(remat: bool | str) -> Any:
+    """The `jax.checkpoint` policy a `remat` setting (True or a name in REMAT_POLICIES) names; None keeps nothing."""
+    if remat in (True, "nothing_saveable"):
+        return None
+    if remat == "dots_and_fused_attention_saveable":
+        return dots_and_fused_attention_saveable
+    return getattr(jax.checkpoint_policies, remat)
 
 
 def check_remat(remat: bool | str) -> None:
@@ -56,8 +77,7 @@ def rematerialized(layer: type[nn.Module], remat: bool | str, static_argnums: tu
     check_remat(remat)
     if remat is False:
         return layer
-    policy = None if remat in (True, "nothing_saveable") else getattr(jax.checkpoint_policies, remat)
-    return nn.remat(layer, policy=policy, static_argnums=static_argnums)
+    return nn.remat(layer, policy=remat_policy(remat), static_argnums=static_argnums)
 
 
 def layer_norm(eps: float, dtype: Dtype, name: str, affine: bool = True) -> nn.LayerNorm:
