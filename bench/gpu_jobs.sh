@@ -129,6 +129,8 @@ job train_remat_cudnn_autotune 360 "--xla_gpu_enable_triton_gemm=false" "bench/t
 job train_fa_autotune 560 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 96 112 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable \
 --out {out}"
+job train_pre_fa_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
+--stage pretrain --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable --out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
 job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"

@@ -14,6 +14,8 @@ Training step (cronus.post_train_loss + AdamW): the current frame through the ba
 M - 1 past frames under no_grad, epsilon-MSE over repeated_steps draws per sample, grad clip 1.0, fused
 AdamW on fp32 master weights under bf16 autocast.
 Modes: `eager`, and `compile` (torch.compile per stage; the mode string is in every row).
+Running out of memory ends a batch sweep, marking the largest batch that fits; any other error, or no batch
+measured at all, makes the bench exit non-zero after printing its rows.
 """
 
 from __future__ import annotations
@@ -505,6 +507,19 @@ def print_table(rows: list[dict]) -> None:
                   f"{'':>6} {gib(r['peak_memory_gib']):>9}")
 
 
+def sweep_failure(rows: list[dict]) -> str | None:
+    """Why a run of `rows` failed, or None: running out of memory only marks the largest batch that fits, but any
+    other error, or no row measured at all, is a failure (a bench that exits 0 then reads as a result)."""
+    for row in rows:
+        if "error" in row and not (row["error"] == "OutOfMemoryError" or "out of memory" in row["message"].lower()):
+            batch = row.get("batch", row.get("per_device_batch"))
+            return (f"torch_baseline: {row['variant']} {row['mode']} batch {batch} failed with {row['error']}: "
+                    f"{row['message']}")
+    if not any("error" not in row for row in rows):
+        return "torch_baseline: no batch was measured" + (f" ({rows[0]['error']}: {rows[0]['message']})" if rows else "")
+    return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", "--config", nargs="+", default=None, help="default: qwen05b llama7b; with --train: qwen05b")
@@ -521,6 +536,8 @@ def main() -> None:
     parser.add_argument("--jax_flops_json", default=None, help="bench/train_step.py --out file: its XLA FLOP counts")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
+    if args.iters < 1:
+        parser.error(f"--iters {args.iters}; expected at least 1 timed step.")
     variants = args.variants or (["qwen05b"] if args.train else ["qwen05b", "llama7b"])
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
@@ -538,6 +555,9 @@ def main() -> None:
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))
     print(json.dumps(result), flush=True)
+    failure = sweep_failure(rows)
+    if failure:
+        sys.exit(failure)
 
 
 if __name__ == "__main__":

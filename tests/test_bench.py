@@ -703,6 +703,22 @@ def test_torch_baseline_bench_runs_the_same_architecture_eagerly():
     assert _positive(row["backbone_ms"]) and _positive(row["sampler_ms"])
 
 
+def test_torch_baseline_fails_on_any_error_but_running_out_of_memory():
+    """Out of memory ends a batch sweep as a result; any other error, or nothing measured, makes the bench fail."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    from torch_baseline import sweep_failure
+
+    measured = {"variant": "tiny", "mode": "eager", "batch": 1, "median_ms": 2.0}
+    oom = {"variant": "tiny", "mode": "eager", "batch": 8, "error": "OutOfMemoryError",
+           "message": "CUDA out of memory. Tried to allocate 2.00 GiB"}
+    broken = {"variant": "tiny", "mode": "compile", "per_device_batch": 8, "error": "BackendCompilerFailed",
+              "message": "backend='inductor' raised an error"}
+    assert sweep_failure([measured, oom]) is None
+    assert "tiny compile batch 8 failed with BackendCompilerFailed" in sweep_failure([measured, broken])
+    assert sweep_failure([oom]).startswith("torch_baseline: no batch was measured (OutOfMemoryError")
+    assert sweep_failure([]) == "torch_baseline: no batch was measured"
+
+
 def test_gpu_jobs_name_existing_scripts_and_flags():
     """bench/gpu_jobs.sh is run only on a leased GPU, so CI checks statically that every job's script and
     flags exist (argparse would reject a stale flag only after the lease had started)."""
