@@ -217,6 +217,10 @@ job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --
 job torch_train_compile 420 "" "bench/torch_baseline.py --train --train_batches 64 --modes compile --out {out}"
 # At train_fit_h100's batch: its first step compiled in 271 s on an H100 (2026-12-24).
 job torch_train_compile_h100 420 "" "bench/torch_baseline.py --train --train_batches 48 --modes compile --out {out}"
+# torch.compile with every block checkpointed, at train_fa_autotune's batch (JAX's best H100 step, 40.4% MFU): the
+# PyTorch user's way to that batch, and the other side of the H100's training comparison (one call each, same machine).
+job torch_train_ckpt_h100 560 "" "bench/torch_baseline.py --train --train_checkpointing --train_batches 96 \
+--modes compile --out {out}"
 # #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"

@@ -4,6 +4,7 @@ attention, a DiT written here), to be timed in the same call on the same card.
 
     python bench/torch_baseline.py --variants qwen05b llama7b --batches 1 8 64 --out torch_inference.json
     python bench/torch_baseline.py --train --train_batches 8 16 32 --jax_flops_json train.json --out torch_train.json
+    python bench/torch_baseline.py --train --train_checkpointing --train_batches 64 96 --out torch_train_ckpt.json
 
 Inference step (policy.act_step): both ViTs on the current frame (patch tokens of the second-to-last
 block), the fused-GELU projector, the LLM on [first prompt token, 256 patches, rest of the 32-token
@@ -33,6 +34,7 @@ from pathlib import Path
 import timm
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 import transformers
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
@@ -155,6 +157,7 @@ class Head(nn.Module):
         self.final_norm = nn.LayerNorm(w, dc.norm_eps, elementwise_affine=False)
         self.final = nn.Linear(w, dc.action_dim)
         self.scale = c.diffusion.guidance_scale
+        self.checkpoint_blocks = False  # set by enable_checkpointing
 
     def modulate(self, f: torch.Tensor) -> torch.Tensor:
         """(B, M, D) oldest first -> condition tokens (B, M - 1 + n, width)."""
@@ -172,7 +175,10 @@ class Head(nn.Module):
         step = self.t_fc2(F.silu(self.t_fc1(torch.cat([args.cos(), args.sin()], dim=-1).to(dtype))))
         h = torch.cat([step[:, None], self.action_embedder(x.to(dtype))], dim=1) + self.pos_embed
         for block in self.blocks:
-            h = block(h, context)
+            if self.checkpoint_blocks and torch.is_grad_enabled():
+                h = torch.utils.checkpoint.checkpoint(block, h, context, use_reentrant=False)
+            else:
+                h = block(h, context)
         return self.final(self.final_norm(h))[:, 1:].float()
 
 
@@ -184,6 +190,20 @@ class Cronus(nn.Module):
         d = c.diffusion  # training's q_sample table (float64 schedule, as diffusion.make_schedule)
         betas = torch.tensor(beta_schedule(d.beta_schedule, d.train_steps))
         self.register_buffer("train_acp", torch.cumprod(1 - betas, 0).float(), persistent=False)
+
+
+def enable_checkpointing(model: Cronus) -> None:
+    """Activation checkpointing as a PyTorch user turns it on: timm's and transformers' own switches for the ViT
+    and LLM blocks, and torch.utils.checkpoint around each DiT block. Each block keeps only its inputs and
+    recomputes the rest in the backward pass, which lets a larger batch fit (the JAX step's remat)."""
+    for vit in model.backbone.vits:
+        vit.set_grad_checkpointing(True)
+    llm = model.backbone.llm
+    if hasattr(llm, "activation_checkpointing_enable"):  # transformers 5's name; 4's is deprecated there
+        llm.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
+    else:
+        llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    model.head.checkpoint_blocks = True
 
 
 def ddim_plan(c: CronusConfig, device) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -415,6 +435,8 @@ def bench_train(variant: str, args, device, matmul_rate: float) -> list[dict]:
                 jax_flops[r["per_device_batch"]] = r["flops"]
     with torch.device(device):
         model = Cronus(c).train()  # fp32 master weights
+    if args.train_checkpointing:
+        enable_checkpointing(model)
     params = [p for p in model.parameters()]
     opt = torch.optim.AdamW(params, lr=4e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0,
                             fused=device.type == "cuda")
@@ -427,7 +449,8 @@ def bench_train(variant: str, args, device, matmul_rate: float) -> list[dict]:
             loss_fn = torch.compile(loss_fn, mode=args.train_compile_mode, dynamic=False)
         for batch in args.train_batches:
             base = {"framework": "torch", "mode": mode, "variant": variant, "stage": "post_train",
-                    "per_device_batch": batch, "compile_mode": args.train_compile_mode if mode == "compile" else None}
+                    "per_device_batch": batch, "compile_mode": args.train_compile_mode if mode == "compile" else None,
+                    "checkpointing": args.train_checkpointing}
             try:
                 m, s = c.num_frames, c.image_size
                 images = torch.randint(0, 255, (batch, m, 3, s, s), dtype=torch.uint8, device=device)
@@ -533,6 +556,8 @@ def main() -> None:
     parser.add_argument("--train_batches", nargs="+", type=int, default=[8, 16, 32])
     parser.add_argument("--train_compile_mode", default="default",
                         choices=("default", "max-autotune", "max-autotune-no-cudagraphs"))
+    parser.add_argument("--train_checkpointing", action="store_true",
+                        help="with --train: every ViT, LLM and DiT block recomputed in the backward pass")
     parser.add_argument("--jax_flops_json", default=None, help="bench/train_step.py --out file: its XLA FLOP counts")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()

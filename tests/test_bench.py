@@ -719,6 +719,47 @@ def test_torch_baseline_fails_on_any_error_but_running_out_of_memory():
     assert sweep_failure([]) == "torch_baseline: no batch was measured"
 
 
+def test_torch_baseline_checkpointing_recomputes_every_block_kind_in_the_backward_pass():
+    """--train_checkpointing: the MLPs of a ViT block, an LLM layer and a DiT block each run forward twice in a
+    training step (once more while the backward pass recomputes them), and once without it; the gradients are the
+    same."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    import torch
+    from torch_baseline import TRAIN_PROMPT_TOKENS, Cronus, enable_checkpointing, head_loss
+
+    from cronus_jax.model.config import CronusConfig
+    from cronus_jax.model.presets import model_preset
+
+    c = CronusConfig.from_dict(model_preset("tiny"))
+    torch.manual_seed(0)
+    model = Cronus(c).train()
+    # Each block's MLP: transformers checkpoints inside a decoder layer's own call, so the layer itself is called once.
+    blocks = [model.backbone.vits[0].blocks[0].mlp, model.backbone.llm.layers[0].mlp, model.head.blocks[0].mlp]
+    pixels = torch.rand(2, 3, c.image_size, c.image_size)
+    ids = torch.randint(0, 100, (2, TRAIN_PROMPT_TOKENS))
+    actions = torch.rand(2, c.decoder.chunk_length, c.decoder.action_dim) * 2 - 1
+
+    def forward_calls_and_grads():
+        calls = [0] * len(blocks)
+        hooks = [b.register_forward_pre_hook(lambda *_, i=i: calls.__setitem__(i, calls[i] + 1))
+                 for i, b in enumerate(blocks)]
+        torch.manual_seed(1)
+        chunk = model.backbone(pixels, ids)[:, None].repeat(1, c.num_frames, 1)
+        model.zero_grad(set_to_none=True)
+        head_loss(model, chunk, actions).backward()
+        for hook in hooks:
+            hook.remove()
+        return calls, [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    plain_calls, plain_grads = forward_calls_and_grads()
+    enable_checkpointing(model)
+    calls, grads = forward_calls_and_grads()
+    assert (plain_calls, calls) == ([1, 1, 1], [2, 2, 2])
+    assert len(grads) == len(plain_grads)
+    for a, b in zip(plain_grads, grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_gpu_jobs_name_existing_scripts_and_flags():
     """bench/gpu_jobs.sh is run only on a leased GPU, so CI checks statically that every job's script and
     flags exist (argparse would reject a stale flag only after the lease had started)."""
