@@ -49,7 +49,8 @@ FUSED_ATTENTION_FORWARD = "dot_product_attention_fwd_wrapper"
 def dots_and_fused_attention_saveable(primitive: Any, *args: Any, **params: Any) -> bool:
     """A `jax.checkpoint` policy: keep the weight matmuls' outputs and cuDNN's fused attention forward's (its
     output and softmax statistics, which its backward kernel reads). Otherwise the backward pass reruns that
-    forward kernel in every layer; keeping its output costs one activation per layer. With XLA's attention it is
+    forward kernel in every layer; keeping its output costs one activation per layer (qwen05b post-training on an
+    H100 at batch 96: 1.2% faster for 3.8 GiB, BENCHMARKS.md). With XLA's attention it is
     "dots_with_no_batch_dims_saveable"."""
     return (primitive.name == FUSED_ATTENTION_FORWARD
             or jax.checkpoint_policies.dots_with_no_batch_dims_saveable(primitive, *args, **params))
