@@ -47,6 +47,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from spread import spread  # noqa: E402
+from sweep import is_out_of_memory  # noqa: E402
 
 PROMPT_TOKENS = 32  # bench/inference.py's prompt length
 TRAIN_PROMPT_TOKENS = 64  # bench/train_step.py's synthetic batch
@@ -534,7 +535,7 @@ def sweep_failure(rows: list[dict]) -> str | None:
     """Why a run of `rows` failed, or None: running out of memory only marks the largest batch that fits, but any
     other error, or no row measured at all, is a failure (a bench that exits 0 then reads as a result)."""
     for row in rows:
-        if "error" in row and not (row["error"] == "OutOfMemoryError" or "out of memory" in row["message"].lower()):
+        if "error" in row and not (row["error"] == "OutOfMemoryError" or is_out_of_memory(row["message"])):
             batch = row.get("batch", row.get("per_device_batch"))
             return (f"torch_baseline: {row['variant']} {row['mode']} batch {batch} failed with {row['error']}: "
                     f"{row['message']}")

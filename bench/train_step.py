@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import (add_split_rows_argument, compiled_memory_gib, device_ceilings, forward_flops, gib,  # noqa: E402
                        peak_memory_gib, random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
+from sweep import is_out_of_memory  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
@@ -43,12 +44,6 @@ from cronus_jax.train.sharding import put_batch  # noqa: E402
 
 # Dense bf16 tensor-core peaks from the vendors' data sheets (SXM parts), by `device_kind`.
 NOMINAL_BF16_TFLOPS = {"NVIDIA H100 80GB HBM3": 989.4, "NVIDIA H200": 989.4, "NVIDIA A100-SXM4-80GB": 312.0}
-
-
-def is_out_of_memory(error: Exception) -> bool:
-    """XLA's allocation failures (at compile or at run time), the one error that ends a batch sweep normally."""
-    text = str(error)
-    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
 TEXT_TOKENS = 64  # prompt (and, at stage 1, action) tokens of the synthetic batch
