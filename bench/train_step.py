@@ -52,10 +52,10 @@ TEXT_TOKENS = 64  # prompt (and, at stage 1, action) tokens of the synthetic bat
 def analytic_train_flops(params, config, stage: str, batch: int) -> float:
     """Matmul and attention FLOPs of one training step (`inference.forward_flops`): 3 x forward for passes
     with gradients, 1 x for the past frames' backbone forward (no gradient), the DiT at each of its repeated
-    noise draws; stage 1 adds the LM head over every text position instead of the DiT."""
+    noise draws; stage 1 adds the LM head at the action tokens (`cronus.pretrain_loss`) instead of the DiT."""
     frame, head = forward_flops(params, config, TEXT_TOKENS)
     if stage == "pretrain":
-        return float(batch * 3 * (frame + 2 * TEXT_TOKENS * config.llm.vocab_size * config.llm.width))
+        return float(batch * 3 * (frame + 2 * config.decoder.action_dim * config.llm.vocab_size * config.llm.width))
     return float(batch * (3 * frame + config.num_past_frames * frame + 3 * config.diffusion.repeated_steps * head))
 
 

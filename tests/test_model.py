@@ -291,24 +291,39 @@ def test_pretrain_loss_is_cross_entropy_on_action_tokens_only(model, params, pro
     tok = cronus.action_tokenizer(model.config)
     actions = jnp.array([[0.1, -0.2, 0.3, -0.4, 0.5, -0.6, 1.0], [0.0] * 7])
     s1_ids, s1_mask, target = cronus.append_actions(ids, mask, actions, tok, pad_id=258)
-    batch = cronus.PretrainBatch(images[:, -1], s1_ids, s1_mask, target)
-    loss, metrics = jax.jit(lambda p: cronus.pretrain_loss(model, p, batch))(params)
-
-    logits = np.asarray(model.apply(params, images[:, -1], s1_ids, s1_mask, method=cronus.CronusVLA.text_logits),
-                        np.float64)
+    loss_fn = jax.jit(lambda p, t: cronus.pretrain_loss(model, p, cronus.PretrainBatch(images[:, -1], s1_ids,
+                                                                                       s1_mask, t)))
+    every_column = jnp.broadcast_to(jnp.arange(s1_ids.shape[1]), s1_ids.shape)
+    logits = np.asarray(model.apply(params, images[:, -1], s1_ids, s1_mask, every_column,
+                                    method=cronus.CronusVLA.text_logits), np.float64)
     assert logits.shape == s1_ids.shape + (model.config.llm.vocab_size,)
-    ids_np, target_np = np.asarray(s1_ids), np.asarray(target)
-    nll, hits = [], []
-    for b in range(B):
-        for t in np.nonzero(target_np[b])[0]:
-            row = logits[b, t - 1]  # logit t-1 predicts token t
-            log_z = np.log(np.sum(np.exp(row - row.max()))) + row.max()
-            nll.append(log_z - row[ids_np[b, t]])
-            hits.append(np.argmax(row) == ids_np[b, t])
-    assert len(nll) == B * 7
-    np.testing.assert_allclose(float(loss), np.mean(nll), rtol=1e-5)
-    np.testing.assert_allclose(float(metrics["token_accuracy"]), np.mean(hits), atol=1e-6)
-    assert 0.0 <= float(metrics["action_l1"]) <= 2.0
+    ids_np = np.asarray(s1_ids)
+
+    def reference(target_np):  # every column's logits, in float64
+        nll, hits = [], []
+        for b in range(B):
+            for t in np.nonzero(target_np[b])[0]:
+                row = logits[b, t - 1]  # logit t-1 predicts token t
+                log_z = np.log(np.sum(np.exp(row - row.max()))) + row.max()
+                nll.append(log_z - row[ids_np[b, t]])
+                hits.append(np.argmax(row) == ids_np[b, t])
+        return np.mean(nll), np.mean(hits), len(nll)
+
+    # The batch append_actions builds, then one whose second row has three of its targets masked out (the
+    # gathered columns are padded there), then a row with the first prompt token as an eighth target.
+    fewer = np.asarray(target).copy()
+    fewer[1, np.nonzero(fewer[1])[0][[0, 3, 6]]] = False
+    more = np.asarray(target).copy()
+    more[0, 1] = True
+    for target_np, count in ((np.asarray(target), B * 7), (fewer, B * 7 - 3)):
+        loss, metrics = loss_fn(params, jnp.asarray(target_np))
+        want_loss, want_accuracy, n = reference(target_np)
+        assert n == count
+        np.testing.assert_allclose(float(loss), want_loss, rtol=1e-5)
+        np.testing.assert_allclose(float(metrics["token_accuracy"]), want_accuracy, atol=1e-6)
+        assert 0.0 <= float(metrics["action_l1"]) <= 2.0
+    loss, _ = loss_fn(params, jnp.asarray(more))
+    assert np.isnan(float(loss)), "a row with more targets than action_dim must not have some silently dropped"
 
 
 # ---------------------------------------------------------------------------------------------------

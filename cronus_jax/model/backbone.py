@@ -82,12 +82,15 @@ class Backbone(nn.Module):
         hidden, mask = self.hidden_states(pixels, token_ids, text_mask)
         return jnp.take_along_axis(hidden, last_true_index(mask)[:, None, None], axis=1)[:, 0]
 
-    def text_logits(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
-        """Stage 1: LM logits (N, T, V) at the text positions, aligned with `token_ids`.
+    def text_logits(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array, columns: jax.Array
+                    ) -> jax.Array:
+        """Stage 1: LM logits (N, K, V) at the text columns (N, K) of `token_ids`.
 
-        Logit t predicts token t + 1, as in any causal LM; the image patches' positions are dropped.
+        The logit at column t predicts token t + 1, as in any causal LM. Only the columns asked for reach the LM
+        head: at stage 1 the loss needs 7 of them, and a (N, T, V) float32 array of every column's logits over a
+        151,936-token vocabulary would be the step's largest.
         """
         hidden, _ = self.hidden_states(pixels, token_ids, text_mask)
-        p = hidden.shape[1] - token_ids.shape[1]
-        text_hidden = jnp.concatenate([hidden[:, :1], hidden[:, 1 + p:]], axis=1)
-        return self.llm.logits(text_hidden)
+        patches = hidden.shape[1] - token_ids.shape[1]  # the image's positions sit after the first token
+        rows = jnp.where(columns > 0, columns + patches, 0)
+        return self.llm.logits(jnp.take_along_axis(hidden, rows[..., None], axis=1))

@@ -73,8 +73,9 @@ class CronusVLA(nn.Module):
         """One frame per row: (N, H, W, 3), (N, T) -> learnable features (N, D)."""
         return self.backbone(pixels, token_ids, text_mask)
 
-    def text_logits(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
-        return self.backbone.text_logits(pixels, token_ids, text_mask)
+    def text_logits(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array, columns: jax.Array
+                    ) -> jax.Array:
+        return self.backbone.text_logits(pixels, token_ids, text_mask, columns)
 
     def predict_noise(self, noisy_actions: jax.Array, t: jax.Array, feature_chunk: jax.Array,
                       unconditional: jax.Array) -> jax.Array:
@@ -101,7 +102,8 @@ class CronusVLA(nn.Module):
 
     def __call__(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
         """Touches every parameter once; used only to build the parameter tree."""
-        logits = self.text_logits(pixels, token_ids, text_mask)
+        every_column = jnp.broadcast_to(jnp.arange(token_ids.shape[1]), token_ids.shape)
+        logits = self.text_logits(pixels, token_ids, text_mask, every_column)
         feature = self.features(pixels, token_ids, text_mask)
         chunk = jnp.repeat(feature[:, None], self.config.num_frames, axis=1)
         n = pixels.shape[0]
@@ -241,7 +243,7 @@ class PretrainBatch(NamedTuple):
     images: jax.Array  # (B, S, S, 3)
     token_ids: jax.Array  # (B, T) prompt followed by the action tokens (then padding)
     text_mask: jax.Array  # (B, T) bool
-    target_mask: jax.Array  # (B, T) bool: True where token_ids holds a token to predict
+    target_mask: jax.Array  # (B, T) bool: True where token_ids holds a token to predict, at most action_dim a row
 
 
 def action_tokenizer(config: CronusConfig) -> ActionTokenizer:
@@ -264,18 +266,33 @@ def append_actions(prompt_ids: jax.Array, prompt_mask: jax.Array, actions: jax.A
     return ids, mask, target
 
 
+def target_columns(target_mask: jax.Array, count: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(B, T) target mask -> the columns (B, count) of each row's first `count` targets in order, which of them
+    are targets (a row with fewer is padded with non-targets), and whether some row had more than `count`.
+
+    Column 0 is never a target: no logit comes before it."""
+    is_target = target_mask.astype(bool).at[:, 0].set(False)
+    columns = jnp.argsort(~is_target, axis=1, stable=True)[:, :count]  # targets first, each row in column order
+    present = jnp.take_along_axis(is_target, columns, axis=1)
+    return columns, present, jnp.sum(is_target) > jnp.sum(present)
+
+
 def pretrain_loss(model: CronusVLA, params: Params, batch: PretrainBatch
                   ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Next-token cross-entropy on the action tokens only, with token accuracy and decoded-action L1."""
+    """Next-token cross-entropy on the action tokens only, with token accuracy and decoded-action L1.
+
+    Only the columns before the targets (at most `action_dim` a row, as `append_actions` writes them) reach the LM
+    head. A row with more targets makes the loss NaN rather than have some of them silently left out."""
     check_frames(batch.images, model.config, None)
+    columns, present, overflow = target_columns(batch.target_mask, model.config.decoder.action_dim)
     logits = model.apply(params, to_unit_pixels(batch.images), batch.token_ids, batch.text_mask,
-                         method=CronusVLA.text_logits)
-    logits, targets = logits[:, :-1], batch.token_ids[:, 1:]
-    weight = batch.target_mask[:, 1:].astype(jnp.float32)
+                         jnp.maximum(columns - 1, 0), method=CronusVLA.text_logits)
+    targets = jnp.take_along_axis(batch.token_ids, columns, axis=1)
+    weight = present.astype(jnp.float32)
     count = jnp.maximum(weight.sum(), 1.0)
     log_probs = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     nll = -jnp.take_along_axis(log_probs, targets[..., None], axis=-1)[..., 0]
-    loss = jnp.sum(nll * weight) / count
+    loss = jnp.where(overflow, jnp.nan, jnp.sum(nll * weight) / count)
     predicted = jnp.argmax(logits, axis=-1)
     tok = action_tokenizer(model.config)
     accuracy = jnp.sum((predicted == targets) * weight) / count
