@@ -204,6 +204,11 @@ job inf_closed  300 "" "bench/inference.py --variants qwen05b --batches 1 8 --at
 # Policy's defaults at batch 1 under the profiler: how much of the step the card itself is busy (busy_ms), on an H100.
 job inf_profile 150 "" "bench/inference.py --variants qwen05b --batches 1 --attention cudnn --gemms cublaslt \
 --profile 5 --out {out}"
+# inf_profile with command buffers off, so the trace names each cuBLASLt, cuDNN and Pallas kernel: compiled for an H100
+# on the CPU, those are 1,367 of the step's 2,134 operations (994 of them the DiT's), the ones inf_profile's trace left
+# unnamed inside CUDA graphs (1,590 kernels, 7.49 of its 8.98 busy ms on an H100, fiftieth session).
+job inf_profile_parts 150 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 1 \
+--attention cudnn --gemms cublaslt --profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
 # torch.compile's first step takes 86-111 s a batch on an H200 (2026-12-23), so the compiled rows get a job of their
 # own: at 240 s with eager beside them, the job ended before compiled batch 64.
