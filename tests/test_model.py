@@ -293,10 +293,17 @@ def test_pretrain_loss_is_cross_entropy_on_action_tokens_only(model, params, pro
     s1_ids, s1_mask, target = cronus.append_actions(ids, mask, actions, tok, pad_id=258)
     loss_fn = jax.jit(lambda p, t: cronus.pretrain_loss(model, p, cronus.PretrainBatch(images[:, -1], s1_ids,
                                                                                        s1_mask, t)))
-    every_column = jnp.broadcast_to(jnp.arange(s1_ids.shape[1]), s1_ids.shape)
-    logits = np.asarray(model.apply(params, images[:, -1], s1_ids, s1_mask, every_column,
-                                    method=cronus.CronusVLA.text_logits), np.float64)
+
+    def every_text_logit(m, pixels, ids, mask):  # the LM head on every text position, the image's dropped
+        hidden, _ = m.backbone.hidden_states(pixels, ids, mask)
+        patches = hidden.shape[1] - ids.shape[1]
+        return m.backbone.llm.logits(jnp.concatenate([hidden[:, :1], hidden[:, 1 + patches:]], axis=1))
+
+    logits = np.asarray(model.apply(params, images[:, -1], s1_ids, s1_mask, method=every_text_logit), np.float64)
     assert logits.shape == s1_ids.shape + (model.config.llm.vocab_size,)
+    every_column = jnp.broadcast_to(jnp.arange(s1_ids.shape[1]), s1_ids.shape)
+    gathered = model.apply(params, images[:, -1], s1_ids, s1_mask, every_column, method=cronus.CronusVLA.text_logits)
+    np.testing.assert_allclose(np.asarray(gathered), logits, rtol=1e-5, atol=1e-5)
     ids_np = np.asarray(s1_ids)
 
     def reference(target_np):  # every column's logits, in float64
