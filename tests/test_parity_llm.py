@@ -259,3 +259,30 @@ def test_config_from_v4_style_json():
     assert llm_config_from_hf(d2)["kv_heads"] == 32 and llm_config_from_hf(d2)["rope_theta"] == 10000.0
     with pytest.raises(ValueError, match=r"attention_bias"):
         llm_config_from_hf(dict(d, attention_bias=True))
+
+
+def _dot_operand_dtypes(jaxpr) -> list[tuple]:
+    """The operand dtypes of every dot_general in `jaxpr`, nested calls included."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.append(tuple(v.aval.dtype for v in eqn.invars))
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            found += _dot_operand_dtypes(sub)
+    return found
+
+
+def test_bf16_heads_multiply_in_bf16_as_hf_does(case):
+    """In bf16 the tied head (Qwen2 here) multiplies by the embedding table cast to bf16, as the untied one (Llama)
+    does by its kernel, and as HF's bf16 model does; the logits come back in float32."""
+    model = CausalLM(case.config, jnp.bfloat16)
+    hidden = jnp.asarray(case.hidden, jnp.bfloat16)
+    head = lambda h: model.apply({"params": case.params}, h, method=CausalLM.logits)  # noqa: E731
+    assert _dot_operand_dtypes(jax.make_jaxpr(head)(hidden).jaxpr) == [(jnp.bfloat16, jnp.bfloat16)]
+    logits = np.asarray(head(hidden))
+    assert logits.dtype == np.float32
+    weight = case.state["model.embed_tokens.weight" if case.config.tie_embeddings else "lm_head.weight"]
+    with torch.no_grad():
+        ref = torch.nn.functional.linear(torch.from_numpy(np.asarray(hidden, np.float32)).bfloat16(),
+                                         torch.from_numpy(weight).bfloat16()).float().numpy()
+    np.testing.assert_allclose(logits, ref, rtol=2**-8, atol=2**-8 * float(np.abs(ref).max()))

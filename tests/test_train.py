@@ -15,7 +15,7 @@ import pytest
 
 from cronus_jax.model.config import ConfigError
 from cronus_jax.train import checkpoint
-from cronus_jax.train.loop import TrainingDiverged, initial_state, plan, setup, train
+from cronus_jax.train.loop import TrainingDiverged, check_batch, initial_state, make_source, plan, setup, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(batch_size=2, episodes=4, episode_length=6)
@@ -97,6 +97,31 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
     assert _latest(tmp_path) == 2
     step, state = _restore(tmp_path)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state.params))
+
+
+def test_a_malformed_source_batch_is_named_before_any_step_runs(tmp_path):
+    from cronus_jax.model import cronus
+
+    config = _config("pretrain", steps=2)
+    p = plan(config)
+    good = make_source(config, p).batch(0, p.local_batch)
+    check_batch(good, p, 0)  # the shipped source's batches pass
+    target = np.asarray(good.target_mask).copy()
+    target[0, np.flatnonzero(~target[0, 1:])[0] + 1] = True  # row 0 gets an eighth target
+    extra = good._replace(target_mask=target)
+
+    class Extra:
+        def batch(self, step, size):
+            return extra
+
+    with pytest.raises(ValueError, match=r"step 0 has 8 target tokens in row 0; expected at most action_dim=7"):
+        train(config, tmp_path, source=Extra(), progress=False)
+    assert _latest(tmp_path) is None
+    post = cronus.PostTrainBatch(good.images, good.token_ids, good.text_mask, np.zeros((2, 4, 7), np.float32))
+    with pytest.raises(ValueError, match=r"step 3 is a PostTrainBatch; stage='pretrain' takes a cronus.PretrainBatch"):
+        check_batch(post, p, 3)
+    with pytest.raises(ValueError, match=r"has images of shape \(1, .*expected 2 rows, .*data.batch_size=2"):
+        check_batch(good._replace(images=good.images[:1]), p, 0)
 
 
 def test_stage1_to_stage2_keeps_the_backbone_bit_identical(tmp_path):

@@ -128,8 +128,13 @@ class CausalLM(nn.Module):
         return self.norm(x)[:, :length]
 
     def logits(self, hidden: jax.Array) -> jax.Array:
+        """(..., D) -> float32 logits (..., V), multiplied in the compute dtype. The tied head takes the embedding table
+        cast to it, as the untied one does its kernel: in float32 (before 2026-12-25) the product and its gradient
+        took the (V, D) table at float32's matmul rate and bytes. (Accumulating into float32 instead would leave the
+        gradient's two matmuls with a float32 operand: float32 again.)"""
         if self.config.tie_embeddings:
-            return self.embed_tokens.attend(hidden.astype(jnp.float32))
+            table = self.embed_tokens.embedding.astype(self.dtype)
+            return jnp.dot(hidden.astype(self.dtype), table.T).astype(jnp.float32)
         return self.lm_head(hidden).astype(jnp.float32)
 
 

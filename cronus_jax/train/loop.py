@@ -131,6 +131,29 @@ class _Source:
         return self.fn(step, size)
 
 
+def check_batch(batch: Any, p: Plan, step: int) -> None:
+    """Raise a one-sentence ValueError unless a source's batch is what the step takes: the stage's batch type with
+    `p.local_batch` rows, and at stage 1 at most `action_dim` targets a row. The row count and the targets are checked
+    here, on the host, because inside the step a wrong count fails as a sharding error and extra targets only as a
+    NaN loss (`cronus.pretrain_loss`)."""
+    expected = cronus.PretrainBatch if p.stage == "pretrain" else cronus.PostTrainBatch
+    where = f"the data source's batch for step {step}"
+    if not isinstance(batch, expected):
+        raise ValueError(f"{where} is a {type(batch).__name__}; stage={p.stage!r} takes a cronus.{expected.__name__}.")
+    for name, value in batch._asdict().items():
+        rows = np.shape(value)[0] if np.ndim(value) else None
+        if rows != p.local_batch:
+            raise ValueError(f"{where} has {name} of shape {np.shape(value)}; expected {p.local_batch} rows, "
+                             f"this process's share of data.batch_size={p.batch_size}.")
+    if p.stage == "pretrain":
+        targets = np.asarray(batch.target_mask, bool)[:, 1:].sum(axis=1)  # column 0 can never be a target
+        allowed = p.model_config.decoder.action_dim
+        if targets.max(initial=0) > allowed:
+            row = int(np.argmax(targets))
+            raise ValueError(f"{where} has {int(targets[row])} target tokens in row {row}; expected at most "
+                             f"action_dim={allowed}, one a dimension of the action (cronus.append_actions).")
+
+
 def load_init_params(path: str) -> Any:
     """Params of a training workdir (its latest checkpoint) or a converted-weights directory, as stored
     (an earlier stage may differ in shape; `take_parts` checks the parts that are taken)."""
@@ -252,7 +275,9 @@ def _train(config: Any, workdir: Path, source: BatchSource | None, progress: boo
     last: dict = {}
     window_start, window_steps = time.perf_counter(), 0
     for step in range(start, p.steps):
-        batch = sharding.put_batch(mesh, source.batch(step, p.local_batch))
+        local = source.batch(step, p.local_batch)
+        check_batch(local, p, step)
+        batch = sharding.put_batch(mesh, local)
         state, metrics = step_fn(state, batch)
         window_steps += 1
         done = step + 1
