@@ -1,5 +1,5 @@
-"""The training loop: exact resume, SIGTERM, NaN guard, stage transfer, config errors. (Sharded equivalence
-on 8 devices and the 8 -> 1 checkpoint restore: tests/test_bench.py, through bench/scaling.py.)"""
+"""The training loop: exact resume, SIGTERM, NaN guard, malformed batches, stage transfer, config errors. (Sharded
+equivalence on 8 devices and the 8 -> 1 checkpoint restore: tests/test_bench.py, through bench/scaling.py.)"""
 
 import json
 import os
