@@ -6,6 +6,8 @@ then give the same final-norm hidden states and logits, with and without right p
 """
 
 import dataclasses
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -261,24 +263,17 @@ def test_config_from_v4_style_json():
         llm_config_from_hf(dict(d, attention_bias=True))
 
 
-def _dot_operand_dtypes(jaxpr) -> list[tuple]:
-    """The operand dtypes of every dot_general in `jaxpr`, nested calls included."""
-    found = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
-            found.append(tuple(v.aval.dtype for v in eqn.invars))
-        for sub in jax.core.jaxprs_in_params(eqn.params):
-            found += _dot_operand_dtypes(sub)
-    return found
-
-
 def test_bf16_heads_multiply_in_bf16_as_hf_does(case):
     """In bf16 the tied head (Qwen2 here) multiplies by the embedding table cast to bf16, as the untied one (Llama)
     does by its kernel, and as HF's bf16 model does; the logits come back in float32."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    from matmul_dtypes import matmul_flops
+
     model = CausalLM(case.config, jnp.bfloat16)
     hidden = jnp.asarray(case.hidden, jnp.bfloat16)
     head = lambda h: model.apply({"params": case.params}, h, method=CausalLM.logits)  # noqa: E731
-    assert _dot_operand_dtypes(jax.make_jaxpr(head)(hidden).jaxpr) == [(jnp.bfloat16, jnp.bfloat16)]
+    _, by_shape, _ = matmul_flops(jax.make_jaxpr(head)(hidden).jaxpr)
+    assert [dtypes for dtypes, *_ in by_shape] == [("bfloat16", "bfloat16")]  # the head's one matmul
     logits = np.asarray(head(hidden))
     assert logits.dtype == np.float32
     weight = case.state["model.embed_tokens.weight" if case.config.tie_embeddings else "lm_head.weight"]
