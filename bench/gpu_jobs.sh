@@ -125,9 +125,10 @@ job train_pre_remat_cudnn_96 280 "$no_autotune" "bench/train_step.py --variant q
 job train_remat_cudnn_autotune 360 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 # train_remat_cudnn_autotune (0.917 s, 39.9% of nominal on an H100, fiftieth session) with each layer also keeping
-# cuDNN's attention forward's outputs, so the backward pass does not rerun it; then batch 112 if that fits.
-job train_fa_autotune 560 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
---stage post_train --batches 96 112 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable \
+# cuDNN's attention forward's outputs, so the backward pass does not rerun it. Batch 112 ran out of memory (fiftieth
+# session), so only 96.
+job train_fa_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
+--stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable \
 --out {out}"
 job train_pre_fa_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage pretrain --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable --out {out}"
