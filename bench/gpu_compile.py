@@ -158,8 +158,9 @@ def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
 
 def planned_memory(compiled) -> dict:
     """The compiled program's buffer plan, in GiB: its arguments (for a training step, the state and the batch),
-    its scratch, and its peak, arguments included; what decides whether a batch fits the card before a GPU is
-    lent."""
+    its scratch, and its peak, arguments included; what says whether a batch may fit the card before a GPU is
+    lent. It is this process's XLA, autotuning nothing: for stage 1 without remat an H100 running jax 0.11.2 asked
+    for 1.2-1.34x this scratch (BENCHMARKS.md, 2026-12-25), so such a plan is a lower bound."""
     stats = compiled.memory_analysis()
     # On a GPU the scratch is one allocation beside the arguments and the outputs not donated into them. With
     # serial CUDA graphs that sum is XLA's own peak; with concurrent ones XLA's peak leaves the scratch out.
