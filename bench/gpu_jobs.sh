@@ -132,11 +132,12 @@ job train_fa_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_step
 --out {out}"
 job train_pre_fa_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage pretrain --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable --out {out}"
-# Stage 1 since 45d39a7, where only the columns before the action tokens reach the LM head: without remat, batch 96
-# plans 66.5 GiB on an H100 (93.2 before; batch 128 plans 90.8), so it needs no remat. Plans of 64.5 GiB have run
-# and of 68.9 have not, so batch 80 comes first. cuBLAS autotuned, Triton's GEMMs off, as train_fa_autotune.
-job train_pre_autotune 560 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
---stage pretrain --batches 80 96 --attention cudnn --out {out}"
+# Stage 1 since 45d39a7, where only the columns before the action tokens reach the LM head, without remat, cuBLAS
+# autotuned, Triton's GEMMs off, as train_fa_autotune. An H200 job (run with needs_h200): on an H100 it ran out of
+# memory even at batch 64, where the CPU plan had 61.1 GiB; on an H200 batch 96 peaked at 96.0 GiB and 128 at 121.9
+# (fifty-third session: 41.4% and 42.8% of nominal).
+job train_pre_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
+--stage pretrain --batches 96 128 --attention cudnn --out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
 job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
