@@ -128,10 +128,9 @@ class CausalLM(nn.Module):
         return self.norm(x)[:, :length]
 
     def logits(self, hidden: jax.Array) -> jax.Array:
-        """(..., D) -> float32 logits (..., V), multiplied in the compute dtype. The tied head takes the embedding table
-        cast to it, as the untied one does its kernel: in float32 (before 2026-12-25) the product and its gradient
-        took the (V, D) table at float32's matmul rate and bytes. (Accumulating into float32 instead would leave the
-        gradient's two matmuls with a float32 operand: float32 again.)"""
+        """(..., D) -> float32 logits (..., V), multiplied in the compute dtype: the tied head casts the (float32)
+        embedding table to it, as the untied head does its kernel, so neither the product nor its gradient runs at
+        float32's matmul rate."""
         if self.config.tie_embeddings:
             table = self.embed_tokens.embedding.astype(self.dtype)
             return jnp.dot(hidden.astype(self.dtype), table.T).astype(jnp.float32)
