@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The GPU measurements of BENCHMARKS.md as named jobs, each under its own time limit, so a short device
-# lease can run the most valuable ones first and keep whatever finished:
+# The GPU measurements of BENCHMARKS.md as named jobs, each under its own time limit, so a short stay on a
+# GPU machine can run the most valuable ones first and keep whatever finished:
 #
 #     bash bench/gpu_jobs.sh eval sim train_post          # results in $OUT, or ./gpu_results
 #     bash bench/gpu_jobs.sh list
@@ -28,19 +28,19 @@ job eval        400 "" "bench/eval.py --variant qwen05b --policies expert,learne
 job eval_expert 300 "" "bench/eval.py --policies expert --batches 64,256,1024 --steps 10 --repeats 2 --out {out}"
 # Both policies at batch 256 in one process: the learned row and its policy-free baseline side by side.
 job eval_256    220 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 256 --steps 10 --repeats 2 --out {out}"
-# The learned policy in the loop at the issue's largest batch, with its policy-free baseline in the same process.
+# The learned policy in the loop at batch 1,024, with its policy-free baseline in the same process.
 job eval_1024   330 "" "bench/eval.py --variant qwen05b --policies expert,learned --batches 1024 --steps 10 \
 --repeats 2 --out {out}"
 job sim         300 "" "bench/sim.py --batches 256,1024 --steps 10 --repeats 2 --out {out}"
 job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 2 --render_only --out {out}"
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 # Unrolled against scanned at batch 8, the one batch both were compiled for an H100 on the CPU: 9,787 against 14,982
-# kernels (BENCHMARKS.md); the scanned row is 2026-12-17's 0.233 s.
+# kernels (BENCHMARKS.md, Training).
 job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
 --out {out}"
 # Unrolled, no remat, at the largest batch an H100 holds: bench/gpu_compile.py --train planned 61.0 and 62.6 GiB
 # peaks at 32 and 48 (77.2 at 64), more than the 75% of the card JAX takes by default (the training jobs take 95%).
-# Batch 48 ran out of memory on 2026-12-21 (one 55 GiB allocation failed), so 32 is the largest.
+# Batch 48 ran out of memory (one 55 GiB allocation failed), so 32 is the largest.
 job train_post_fit 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 \
 --profile 2 --out {out}"
 # Stage 1 unrolled, no remat: planned peaks 60.3 and 62.1 GiB at batches 32 and 48 (79.5 at 64, too much).
@@ -62,7 +62,7 @@ job train_pre_cudnn 300 "$no_autotune" "bench/train_step.py --variant qwen05b --
 # the step did not compile in 235 s).
 job train_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 32 --out {out}"
-# The H200 profile of train_post_fit (2026-12-21) had the card idle 14% of the step, and one CUDA graph of 2,256
+# The H200 profile of train_post_fit had the card idle 14% of the step, and one CUDA graph of 2,256
 # kernels beside ~9,000 launched one by one: command buffers over every kind XLA can capture.
 job train_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train --batches 32 \
 --profile 2 --out {out}"
@@ -70,26 +70,26 @@ job train_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen0
 # 64 plan 59.4 and 61.0 GiB (XLA's attention: 64.2 at 48, 77.2 at 64), and 10,027 kernels at 48 against 12,370.
 job train_cudnn 450 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 48 64 \
 --attention cudnn --profile 2 --out {out}"
-# cuDNN's attention at batch 64 (0.572 s on an H200, 2026-12-21, 4% idle) with command buffers over every kind.
+# cuDNN's attention at batch 64 (4% idle on an H200) with command buffers over every kind.
 job train_cudnn_graphs 300 "$no_autotune $graphs" "bench/train_step.py --variant qwen05b --stage post_train \
 --batches 64 --attention cudnn --profile 2 --out {out}"
 # The largest post-training batch on an H200 with cuDNN's attention, no profile: JAX's side of the comparison with
-# torch_train_compile. 121 s to draw and compile on one H200 (2026-12-23), over 200 s on another (2026-12-24, no row),
-# hence 300 s. On an H100 it planned 61.0 GiB compiled on the CPU, but ran out of memory (2026-12-24, a 53.26 GiB
-# allocation): there train_fit_h100 and torch_train_compile_h100, at batch 48, are the pair.
+# torch_train_compile. 121 s to draw and compile on one H200, over 200 s on another, hence 300 s. On an H100 it
+# planned 61.0 GiB compiled on the CPU, but ran out of memory (a 53.26 GiB allocation): there train_fit_h100 and
+# torch_train_compile_h100, at batch 48, are the pair.
 job train_fit 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --out {out}"
 job train_fit_h100 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 48 \
 --attention cudnn --out {out}"
 # train_fit with each ViT's q, k and v from three matmuls (layers.SPLIT_PROJECTION_ROWS at 4,096 rows; off by
-# default). On an H200 (2026-12-23) it had not compiled after 200 s, where train_fit compiled in 121 s.
+# default). On an H200 it had not compiled after 200 s, where train_fit compiled in 121 s.
 job train_fit_split 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --split-rows 4096 --out {out}"
 # The same with command buffers off, so the profile splits by model part the 398 ms of the 2,404 cuBLAS and cuDNN
 # calls a step (inside a CUDA graph a library kernel carries only the graph's name; XLA's fusions keep theirs).
 job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 64 --attention cudnn --profile 2 --out {out}"
-# Policy's defaults since 2026-12-21 (the "reduce" DiT, cuBLASLt, the inference layout); before, XLA's own choices.
+# XLA's own choices for the step (its DiT, attention and GEMMs), the baseline of the lever jobs below.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
 # inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)
 # take.
@@ -112,11 +112,11 @@ job inf_reduce  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-
 job train_remat_fit 500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 # train_remat_fit's batch 64 with cuDNN's attention: the H100 fits only 48 without remat. With XLA's attention, remat
-# at 64 took 0.806 s on one H200 (2026-12-24), against 0.572 s for cuDNN's without remat on another (2026-12-21);
-# batch 96 did not compile in the 500 s.
+# at 64 took 0.806 s on one H200, against 0.572 s for cuDNN's without remat on another; batch 96 did not compile
+# in the 500 s.
 job train_remat_cudnn_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 64 \
 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
-# The same at batch 96 (0.940 s, 62.8 GiB on an H100, 2026-12-24), and stage 1 with cuDNN's attention at 96.
+# The same at batch 96 (0.940 s, 62.8 GiB on an H100), and stage 1 with cuDNN's attention at 96.
 job train_remat_cudnn_96 300 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 96 \
 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
 job train_pre_remat_cudnn_96 280 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
@@ -124,18 +124,16 @@ job train_pre_remat_cudnn_96 280 "$no_autotune" "bench/train_step.py --variant q
 # train_remat_cudnn_96 with cuBLAS's algorithms autotuned (Triton's GEMMs still off): the H100's last lever on MFU.
 job train_remat_cudnn_autotune 360 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
-# train_remat_cudnn_autotune (0.917 s, 39.9% of nominal on an H100, fiftieth session) with each layer also keeping
-# cuDNN's attention forward's outputs, so the backward pass does not rerun it. Batch 112 ran out of memory (fiftieth
-# session), so only 96.
+# train_remat_cudnn_autotune (0.917 s, 39.9% of nominal on an H100) with each layer also keeping cuDNN's attention
+# forward's outputs, so the backward pass does not rerun it. Batch 112 ran out of memory, so only 96.
 job train_fa_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage post_train --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable \
 --out {out}"
 job train_pre_fa_autotune 300 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage pretrain --batches 96 --attention cudnn --remat --remat-policy dots_and_fused_attention_saveable --out {out}"
-# Stage 1 since 45d39a7, where only the columns before the action tokens reach the LM head, without remat, cuBLAS
-# autotuned, Triton's GEMMs off, as train_fa_autotune. An H200 job (run with needs_h200): on an H100 it ran out of
-# memory even at batch 64, where the CPU plan had 61.1 GiB; on an H200 batch 96 peaked at 96.0 GiB and 128 at 121.9
-# (fifty-third session: 41.4% and 42.8% of nominal).
+# Stage 1 (only the columns before the action tokens reach the LM head) without remat, cuBLAS autotuned, Triton's
+# GEMMs off, as train_fa_autotune. An H200 job: on an H100 it ran out of memory even at batch 64, where the CPU plan
+# had 61.1 GiB; on an H200 batch 96 peaked at 96.0 GiB and 128 at 121.9 (41.4% and 42.8% of nominal).
 job train_pre_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_step.py --variant qwen05b \
 --stage pretrain --batches 96 128 --attention cudnn --out {out}"
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
@@ -158,11 +156,11 @@ job inf_llama_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit
 job inf_llama_lt 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --graphs serial concurrent --out {out}"
 # XLA's dot merger copies the weights it joins every step (3.0 GiB written a llama7b step, 0.46 GiB qwen05b:
-# bench/gpu_compile.py's argument_concatenations); `--dots separate`, the default since 2026-12-21, keeps the matmuls
+# bench/gpu_compile.py's argument_concatenations); `--dots separate`, the default, keeps the matmuls
 # apart. Both ways, the fewest-kernel step, one process per variant's weights.
 job inf_dots_ab 420 "" "bench/inference.py --variants llama7b qwen05b --batches 1 --dit-kernels reduce \
 --attention cudnn --gemms cublaslt --dots separate merged --out {out}"
-# The parameters in Policy's inference layout (`--layout inference`, since 2026-12-21: the LLM's q/k/v and gate/up
+# The parameters in Policy's inference layout (`--layout inference`: the LLM's q/k/v and gate/up
 # joined once at load, DINOv2's layer scales folded in) against the stored layout, each with XLA's dot merger off and
 # on (on, it joins the stored q/k/v again by copying the weights every step): four programs of qwen05b's
 # fewest-kernel step, one process, one set of weights ...
@@ -176,21 +174,20 @@ job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --d
 job inf_batches 240 "" "bench/inference.py --variants qwen05b --batches 1 8 64 --attention cudnn \
 --gemms cublaslt --out {out}"
 # The DiT's attentions as fused products and sums against XLA's matmuls, at each batch: where the one overtakes the
-# other is `dit.REDUCE_MAX_SEQUENCES`, "auto"'s switch (between batch 8 and 16 on one H200, 2026-12-24).
+# other is `dit.REDUCE_MAX_SEQUENCES`, "auto"'s switch off a GPU (between batch 8 and 16 on one H200).
 job inf_dit_batches 420 "" "bench/inference.py --variants qwen05b --batches 1 8 12 16 32 64 --dit-kernels reduce xla \
 --attention cudnn --gemms cublaslt --out {out}"
-# The DiT's attentions four ways at batches 8 and 64, one process: on one H200 (2026-12-24) "pallas" (one small
+# The DiT's attentions four ways at batches 8 and 64, one process: on one H200 "pallas" (one small
 # program per sequence and head) took 21.64 / 102.27 ms, "cudnn" 24.79 / 103.46, "reduce" 26.09 / 125.98 and "xla"
-# 26.38 / 104.56, so the "auto" DiT is "pallas" on a GPU since.
+# 26.38 / 104.56, so the "auto" DiT is "pallas" on a GPU.
 job inf_dit_cudnn 420 "" "bench/inference.py --variants qwen05b --batches 8 64 --dit-kernels reduce xla cudnn pallas \
 --attention cudnn --gemms cublaslt --out {out}"
-# Where batch 64's time goes (123.45 ms on an H100 on 2026-12-21 against torch.compile's 114.4 on another): Policy's
+# Where batch 64's time goes: Policy's
 # defaults, the backbone and sampler timed alone, the traced steps split by model part and kernel kind (command
 # buffers off, so that each cuBLAS and cuDNN call is named in the trace).
 job inf_b64_parts 240 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 64 \
 --dit-kernels reduce --attention cudnn --gemms cublaslt --parts --profile 3 --out {out}"
-# inf_b64_parts at batch 8, where torch.compile led by the most (23.99 against 28.66 ms on one H200, 2026-12-23):
-# from batch 1 to 8 JAX's step grew by 14.2 ms and torch.compile's by 8.9 ms, for 6.1 ms more of the FLOP floor.
+# inf_b64_parts at batch 8, where torch.compile once led by the most (23.99 against 28.66 ms on one H200).
 job inf_b8_parts 200 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 8 \
 --dit-kernels reduce --attention cudnn --gemms cublaslt --parts --profile 3 --out {out}"
 # inf_batches's batch 64 with each ViT's q, k and v from three matmuls (layers.SPLIT_PROJECTION_ROWS at 4,096
@@ -208,11 +205,11 @@ job inf_profile 150 "" "bench/inference.py --variants qwen05b --batches 1 --atte
 --profile 5 --out {out}"
 # inf_profile with command buffers off, so the trace names each cuBLASLt, cuDNN and Pallas kernel: compiled for an H100
 # on the CPU, those are 1,367 of the step's 2,134 operations (994 of them the DiT's), the ones inf_profile's trace left
-# unnamed inside CUDA graphs (1,590 kernels, 7.49 of its 8.98 busy ms on an H100, fiftieth session).
+# unnamed inside CUDA graphs (1,590 kernels, 7.49 of its 8.98 busy ms on an H100).
 job inf_profile_parts 150 "--xla_gpu_enable_command_buffer=" "bench/inference.py --variants qwen05b --batches 1 \
 --attention cudnn --gemms cublaslt --profile 5 --out {out}"
 job inf_llama   240 "" "bench/inference.py --variants llama7b --batches 1 8 64 --out {out}"
-# torch.compile's first step takes 86-111 s a batch on an H200 (2026-12-23), so the compiled rows get a job of their
+# torch.compile's first step takes 86-111 s a batch on an H200, so the compiled rows get a job of their
 # own: at 240 s with eager beside them, the job ended before compiled batch 64.
 job torch_inf   360 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes compile --out {out}"
 # torch.compile's side of inf_b8_parts and inf_b64_parts: the step, then its backbone and its sampler alone, with the
@@ -223,17 +220,17 @@ job torch_inf_parts 330 "" "bench/torch_baseline.py --variants qwen05b --batches
 job torch_eager 200 "" "bench/torch_baseline.py --variants qwen05b --batches 1 8 64 --modes eager --out {out}"
 job torch_llama 300 "" "bench/torch_baseline.py --variants llama7b --batches 1 8 --modes compile --out {out}"
 job torch_train 400 "" "bench/torch_baseline.py --train --train_batches 16 32 --out {out}"
-# torch.compile alone at train_fit's batch, 64. Its first step compiled in 230 s on an H200 (2026-12-21); with
-# train_fit in the call before it on the same warm machine (their limits sum past a call's 600 s), both sides of #8's
-# training comparison.
+# torch.compile alone at train_fit's batch, 64. Its first step compiled in 230 s on an H200; run right after
+# train_fit on the same machine (their limits sum past 600 s, so as two commands), both sides of the training
+# comparison.
 job torch_train_compile 420 "" "bench/torch_baseline.py --train --train_batches 64 --modes compile --out {out}"
-# At train_fit_h100's batch: its first step compiled in 271 s on an H100 (2026-12-24).
+# At train_fit_h100's batch: its first step compiled in 271 s on an H100.
 job torch_train_compile_h100 420 "" "bench/torch_baseline.py --train --train_batches 48 --modes compile --out {out}"
 # torch.compile with every block checkpointed, at train_fa_autotune's batch (JAX's best H100 step, 40.4% MFU): the
 # PyTorch user's way to that batch, and the other side of the H100's training comparison (one call each, same machine).
 job torch_train_ckpt_h100 560 "" "bench/torch_baseline.py --train --train_checkpointing --train_batches 96 \
 --modes compile --out {out}"
-# #9: the single-GPU baseline of the scaling run; on a multi-GPU kind, the whole run with its checks.
+# The single-GPU baseline of the scaling run; on a multi-GPU machine, the whole run with its checks.
 job scale_base  500 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1 --per_device_batch 16 --check_steps 0 --out {out}"
 job scaling     600 "$no_autotune" "bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --check_steps 3 --out {out}"
 

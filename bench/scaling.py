@@ -1,4 +1,4 @@
-"""Multi-device post-training (#9): the sharded train step on a `data x fsdp` mesh over the first n devices
+"""Multi-device post-training: the sharded train step on a `data x fsdp` mesh over the first n devices
 of the host, for each n, plus the two correctness checks a scaled run needs.
 
     python bench/scaling.py --config qwen05b --devices 1,2,4,8 --per_device_batch 16 --fsdp 8 --out scaling.json

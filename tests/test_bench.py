@@ -761,8 +761,8 @@ def test_torch_baseline_checkpointing_recomputes_every_block_kind_in_the_backwar
 
 
 def test_gpu_jobs_name_existing_scripts_and_flags():
-    """bench/gpu_jobs.sh is run only on a leased GPU, so CI checks statically that every job's script and
-    flags exist (argparse would reject a stale flag only after the lease had started)."""
+    """bench/gpu_jobs.sh runs only on a GPU machine, so CI checks statically that every job's script and
+    flags exist (argparse would reject a stale flag only once the GPU machine had started)."""
     listed = subprocess.run(["bash", str(ROOT / "bench" / "gpu_jobs.sh"), "list"], capture_output=True, text=True,
                             timeout=60, check=True).stdout.strip().splitlines()
     assert {"eval", "sim", "train_post", "train_pre", "inf_base", "torch_inf"} <= {line.split()[0] for line in listed}
