@@ -30,7 +30,7 @@ def _flat(features, prefix=""):
 
 
 JPEG = ("Image", (32, 32, 3), "uint8", "jpeg")
-BRIDGE_LAYOUT = {  # bridge_dataset 1.0.0 (REFERENCE section 2)
+BRIDGE_LAYOUT = {  # bridge_dataset 1.0.0 (https://github.com/google-deepmind/open_x_embodiment)
     **{f"steps/observation/image_{i}": JPEG for i in range(4)},
     "steps/observation/depth_0": ("Image", (32, 32, 1), "uint16", "png"),
     "steps/observation/state": ("Tensor", (7,), "float32", None),

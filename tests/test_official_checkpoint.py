@@ -1,5 +1,6 @@
 """The official CronusVLA `.pt` layout: import, export, the convert command, and decoder parity with a
-PyTorch DiT written here from the paper and REFERENCE section 1."""
+PyTorch DiT written here from the CronusVLA paper (appendix "Model Details") and the official release
+(https://github.com/InternRobotics/CronusVLA)."""
 
 import json
 import math

@@ -1,6 +1,6 @@
 """Data sources: the RLDS pipeline and an in-memory synthetic source.
 
-Layout (one way, DESIGN.md): `writer.py` writes episodes as RLDS, `rlds.py` opens and checks a dataset,
+Layout (one module per job): `writer.py` writes episodes as RLDS, `rlds.py` opens and checks a dataset,
 `oxe.py` maps each dataset to the canonical form, `pipeline.py` turns trajectories into batches, `stats.py`
 holds the normalisation statistics, `generate.py` writes simulator demonstrations. TensorFlow is imported only
 by `tf_runtime.py` (hence only by `writer`, `rlds` and `pipeline`); this file and `oxe.py` stay free of it.

@@ -1,5 +1,6 @@
 """Per-dataset standardisation: one registry entry per dataset name, mapping its RLDS steps to the canonical
-form the pipeline trains on (REFERENCE section 2):
+form the pipeline trains on, following OpenVLA's Open X-Embodiment standardisation
+(https://github.com/openvla/openvla), as the CronusVLA paper's post-training does (appendix "Post-training Details"):
 
 - primary image (and optionally a wrist image), as the name of a `steps/observation` key;
 - proprio (T, P) float32;

@@ -1,5 +1,6 @@
 """Write episodes as an RLDS dataset (a TFDS directory that `tfds.builder_from_directory` reads) in exactly the
-feature layout of one of the real datasets (REFERENCE section 2):
+feature layout of one of the real datasets of the Open X-Embodiment collection
+(https://github.com/google-deepmind/open_x_embodiment):
 
 - `bridge`: bridge_dataset 1.0.0 (WidowX): `image_0..image_3` (jpeg; missing views are zero images),
   `depth_0` (uint16 png), `state` (7), `action` (7), `is_first`, `is_last`, step-level `language_instruction`,

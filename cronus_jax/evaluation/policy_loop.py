@@ -41,7 +41,8 @@ def gripper_init(batch: int) -> GripperState:
 
 def gripper_command(mode: str, g: jax.Array, state: GripperState, first: jax.Array
                     ) -> tuple[jax.Array, GripperState]:
-    """g (B,) in the dataset convention -> the robot's command (B,), per REFERENCE section 1.
+    """g (B,) in the dataset convention -> the robot's command (B,), as the official release's
+    SimplerEnv evaluation converts it (https://github.com/InternRobotics/CronusVLA).
 
     WidowX: absolute, 2 (g > 0.5) - 1 (+1 open). Franka (LIBERO): absolute, +1 closes. Google robot:
     relative, previous - current (+1 closes), and a change beyond 0.5 is repeated for 10 steps.

@@ -11,7 +11,7 @@ from typing import Any
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ConfigError
 
-# SigLIP so400m/14 at 224 px and DINOv2 ViT-L/14 with 4 registers (REFERENCE section 1).
+# SigLIP so400m/14 at 224 px and DINOv2 ViT-L/14 with 4 registers (the CronusVLA paper, appendix "Model Details").
 _SIGLIP_SO400M = dict(width=1152, depth=27, heads=16, mlp_dim=4304, gelu_approximate=True,
                       attention_pool=True, pixel_mean=HALF_MEAN, pixel_std=HALF_STD)
 _DINOV2_L_REG4 = dict(width=1024, depth=24, heads=16, mlp_dim=4096, class_token=True, num_registers=4,

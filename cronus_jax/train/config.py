@@ -1,5 +1,6 @@
 """The training config every `configs/*.py` file starts from (ml_collections; any field can be overridden
-on the command line, e.g. `--config.optim.lr=2e-5`). Defaults are the release's (REFERENCE section 1)."""
+on the command line, e.g. `--config.optim.lr=2e-5`). Defaults are the official release's
+(https://github.com/InternRobotics/CronusVLA; the CronusVLA paper, appendix "Training Details")."""
 
 from __future__ import annotations
 

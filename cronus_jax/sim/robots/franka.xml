@@ -1,4 +1,5 @@
-<!-- Franka Emika Panda, hand-written from the kinematics of REFERENCE section 4 (no meshes): joint offsets
+<!-- Franka Emika Panda, hand-written from the arm's published kinematics (MuJoCo Menagerie's franka_emika_panda,
+     https://github.com/google-deepmind/mujoco_menagerie; no meshes): joint offsets
      0.333 (z), 0.316, 0.0825, -0.0825 / 0.384, 0.088, flange 0.107, the hand turned -45 deg about z, and a
      tool point 0.1 m past the flange between the fingertips. Links are visual capsules that never collide
      (arm self-collision off); the hand and the finger pads collide through the <pair>s a task scene adds.

@@ -1,5 +1,7 @@
-<!-- The Google robot (RT-1 "everyday robot") arm, hand-written from the kinematics of REFERENCE section 4
-     (no meshes): a base 0.062 m up, torso yaw 0.5945 m above it, then shoulder, bicep, elbow, forearm,
+<!-- The Google robot (RT-1 "everyday robot") arm, hand-written from the arm's published kinematics
+     (SimplerEnv, https://github.com/simpler-env/SimplerEnv; MuJoCo Menagerie,
+     https://github.com/google-deepmind/mujoco_menagerie; no meshes): a base 0.062 m up, torso yaw 0.5945 m
+     above it, then shoulder, bicep, elbow, forearm,
      wrist and gripper-roll joints at the listed offsets, a tool point 0.16 m past the roll joint, two
      revolute fingers pivoting at (0, +-0.025, 0.0586), and the head camera about 1.17 m up, tilted down
      0.785 rad. Links are visual capsules that never collide (self-collision off); the finger pads collide

@@ -1,4 +1,6 @@
-<!-- WidowX 250 6DOF, hand-written from the kinematics of REFERENCE section 4 (no meshes).
+<!-- WidowX 250 6DOF, hand-written from the arm's published kinematics
+     (SimplerEnv, https://github.com/simpler-env/SimplerEnv; MuJoCo Menagerie,
+     https://github.com/google-deepmind/mujoco_menagerie; no meshes).
      Links are visual capsules (contype/conaffinity 0, so the arm never self-collides); only the palm and
      the two finger pads collide, through the <pair>s a task scene adds. Bodies are gravity-compensated
      (gravcomp 1) so the joint position servos track IK targets without a steady sag. The base sits at the

@@ -11,7 +11,7 @@ basket (a floor and four walls). Trials, as in SimplerEnv: the source and the ta
 corners of a square of half edge 7.5 cm around (0.30, 0.0) (12 ordered pairs) times two source
 orientations (yaw 0 and 90 deg) = 24 per task. Episodes last 60 control steps (eggplant: 120) at 5 Hz.
 
-Success (REFERENCE section 3): the source rests on (in) the target: its centre lies within the target's
+Success (SimplerEnv's Bridge tasks, https://github.com/simpler-env/SimplerEnv): the source rests on (in) the target: its centre lies within the target's
 half extent + 3 mm in the target's frame; its bottom is 0..2 cm above the target's top (basket: 0..6 cm
 above its floor); it touches the target; and the carrot and the block touch nothing else but the target or
 the robot (not the table). An episode succeeds when this held at any step (SimplerEnv ends the episode
