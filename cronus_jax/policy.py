@@ -37,8 +37,8 @@ def gpu_compiler_options(gemms: str = "xla", graphs: str = "serial", dots: str =
     """XLA options for how a step compiles on NVIDIA GPUs (other backends ignore them).
     `gemms`: the matmuls as "xla", its default (mostly Triton GEMMs, cuBLAS where autotuning picks it), or
     "cublaslt": every matmul a cuBLASLt call that takes its bias, GELU or residual add as epilogue. Compiled for
-    an H100, "cublaslt" makes a DiT block with the Pallas attention 11 kernels instead of 15, where XLA's Triton
-    GEMMs split the small matmuls' contraction and add the epilogues as kernels of their own (BENCHMARKS.md).
+    an NVIDIA GPU, "cublaslt" makes a DiT block with the Pallas attention 11 kernels instead of 15, where XLA's
+    Triton GEMMs split the small matmuls' contraction and add the epilogues as kernels of their own.
     `graphs`: how the kernels XLA captures as CUDA graphs are ordered. "serial", its default, makes each wait for
     the one before; "concurrent" orders them only by the buffers they share, so independent work (DINOv2's and
     SigLIP's layers) can run at once on a card that one small kernel leaves mostly idle. Buffer assignment then
@@ -236,18 +236,16 @@ class Policy:
     """`settings` (InferenceSettings) say how it acts: DDIM steps, guidance, ensemble or chunk execution,
     centre crop. The ensemble horizon defaults to WidowX's 7. `dit_kernels`: how the DiT's attentions
     compile, one of DIT_KERNELS (`CronusVLA`; same actions, fewer kernels per step on the GPU).
-    `attention`: the backbone's attention, "xla", "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only; on an H100
-    as fast as XLA's at batch 1, 20% faster at batch 64) or "auto" (cuDNN's on an NVIDIA GPU in bf16, else XLA's;
-    `self.attention` is the one chosen). The defaults (cuBLASLt, serial graphs, separate dots: 10.7 ms a qwen05b step
-    at batch 1 on an H100 against 12.2 ms for XLA's choices; the "auto" DiT, the Pallas kernels on a GPU: on one
-    H200 21.6 ms at batch 8 against 26.1 with "reduce" and 102.3 at 64 against 104.6 with "xla", the same at batch 1;
-    `dit.resolved_kernels`, BENCHMARKS.md) are the fastest measured.
+    `attention`: the backbone's attention, "xla", "cudnn" (cuDNN's fused kernel; NVIDIA GPUs only) or "auto"
+    (cuDNN's on an NVIDIA GPU in bf16, else XLA's; `self.attention` is the one chosen). The defaults ("auto"
+    attention, the "auto" DiT of `dit.resolved_kernels`, cuBLASLt, serial graphs, separate dots) are the fastest
+    measured (BENCHMARKS.md, Inference, "Measurements behind the defaults").
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
     `self.params` are in the model's inference layout (`cronus.inference_params`), bound to the step whenever they
     are set: where JAX hoists closed-over constants (`constants_are_hoisted`), the step closes over them, so that a
-    call hands over only the state and inputs instead of the ~1,000 weight buffers (BENCHMARKS.md, "the weights
-    handed to the step"); elsewhere they are its first argument, since JAX would embed closed-over weights."""
+    call hands over only the state and inputs instead of the ~1,000 weight buffers (BENCHMARKS.md, Inference, "The
+    host's cost of the weight buffers"); elsewhere they are its first argument, since JAX would embed closed-over weights."""
 
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),

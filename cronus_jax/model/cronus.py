@@ -30,8 +30,8 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 
 class CronusVLA(nn.Module):
     """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16) in the
-    backbone; the DiT's short sequences (17 tokens, 9 condition tokens) keep XLA's, which was faster there (on
-    an H200 cuDNN made the sampler 0.7 ms slower and the backbone 0.3 ms faster, BENCHMARKS.md).
+    backbone; the DiT's short sequences (17 tokens, 9 condition tokens) keep XLA's, which was measured faster there
+    (BENCHMARKS.md, Inference).
     `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
     one layer per stack in the compiled program; the parameters and the results are the same either way.
     `dit_kernels`: the DiT's attentions as XLA's batched matmuls ("xla"), as XLA's fused products and sums

@@ -44,7 +44,7 @@ class TimestepEmbedder(nn.Module):
 
 class SummedDense(nn.Dense):
     """`nn.Dense` (same parameters, same result) as a broadcast product and a sum in float32: the action embedder
-    under `kernels="reduce"`. Compiled for an H100, its matmul over the 7 action dimensions is a cuBLAS call and
+    under `kernels="reduce"`. Compiled for an NVIDIA GPU, its matmul over the 7 action dimensions is a cuBLAS call and
     two kernels padding the actions and the weights to 8, every DDIM step; the sum fuses into the token
     assembly instead (bench/gpu_compile.py: 30 fewer kernels a step of the sampler's 10). The final layer, a sum
     over the width into 7, keeps its matmul: as a sum, XLA fuses it with the DDIM update into one Triton kernel
@@ -85,20 +85,17 @@ class DiTBlock(nn.Module):
 
 
 # Off a GPU, "auto" runs "reduce" up to this many DiT sequences (a policy batch of 8 with guidance's two rows each),
-# "xla" past it. On one H200 (BENCHMARKS.md, 2026-12-24), qwen05b's step with "reduce" against "xla": 18.1 / 22.4 ms at
-# batch 1, 30.7 / 32.4 at 8, 44.8 / 41.0 at 16, 128.8 / 108.3 at 64: reduce's fused products and sums save launches,
-# but its kernels grow with the rows, where matmuls take a fraction.
+# "xla" past it, where each was measured the faster (BENCHMARKS.md, Inference, "Measurements behind the defaults"):
+# reduce's fused products and sums save launches, but its kernels grow with the rows, where matmuls take a fraction.
 REDUCE_MAX_SEQUENCES = 16
 
 
 def resolved_kernels(kernels: str, sequences: int, head_dim: int, dtype: Dtype) -> str:
     """The kernels a DiT call on `sequences` rows of heads of `head_dim` in `dtype` compiles: `kernels`, with "auto"
     resolved. Where Pallas lowers to Triton (a GPU) and takes the heads, in bf16 or fp16 (in float32 Triton's dots
-    may round to TF32), "auto" is "pallas": on one H200 (BENCHMARKS.md, 2026-12-24, one process) qwen05b's step
-    took 12.28 ms with it at batch 1 against "reduce"'s 12.30, 21.6 at 8 against 24.8-26.4 for "reduce", "xla" and
-    "cudnn", and 102.3 at 64 against 103.5-126.0; llama7b's 18.9 against 20.8 at batch 1. Elsewhere (Pallas's
-    interpreter is slow) it is "reduce" up to REDUCE_MAX_SEQUENCES, "xla" past it. "pallas" has no gradient, so
-    "auto" is for inference."""
+    may round to TF32), "auto" is "pallas", the fastest of the four at every batch measured (BENCHMARKS.md,
+    Inference). Elsewhere (Pallas's interpreter is slow) it is "reduce" up to REDUCE_MAX_SEQUENCES, "xla" past it.
+    "pallas" has no gradient, so "auto" is for inference."""
     if kernels != "auto":
         return kernels
     if dit_kernels.lowers_to_triton() and dit_kernels.takes_head_dim(head_dim) and jnp.dtype(dtype).itemsize == 2:
@@ -119,7 +116,7 @@ class DiT(nn.Module):
     """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
     `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
     tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block is 13 kernels a DDIM step
-    compiled for an H100, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
+    compiled for a GPU, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
     interpreted off the GPU); or "auto": "pallas" on a GPU, elsewhere "reduce" for a few sequences and "xla" for many,
     each call by its batch (`resolved_kernels`). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
 
