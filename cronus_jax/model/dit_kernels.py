@@ -1,7 +1,7 @@
 """The DiT's attention as one Pallas (Triton) kernel per attention, for inference on NVIDIA GPUs.
 
-Why: at batch 1 a control step is bound by the number of kernels, not by bytes or FLOPs (BENCHMARKS.md:
-2.3 us per DiT kernel on an H200, run 10 times per step by DDIM). XLA compiles each of a DiT block's two
+Why: at batch 1 a control step is bound by the number of kernels, not by bytes or FLOPs (BENCHMARKS.md,
+Inference: a few microseconds per DiT kernel, run 10 times per step by DDIM). XLA compiles each of a DiT block's two
 attentions to five or six kernels: the head split and transposes around the two batched matmuls and the
 softmax (bench/gpu_compile.py). Here each is one kernel that reads its heads straight from the fused
 projections (self-attention from qkv (S, T, 3W), cross-attention from q (S, T, W) and the condition's fused
@@ -10,9 +10,8 @@ keys and values (S, C, 2W)) and writes (S, T, W), the layout the output projecti
 projections, LayerNorms and MLP stay XLA's (cuBLAS or Triton GEMMs with their epilogues).
 
 An earlier version fused whole blocks into six kernels (LayerNorm + matmul, attention + projection +
-residual, ...). On an H200 those took 18 us a kernel, 2.2x slower than the XLA blocks (BENCHMARKS.md,
-2026-12-20): each program read a 16-column strip of the weights and each attention program recomputed
-every head. The kernels here do no matmul with the weights at all.
+residual, ...). Those were measured slower than the XLA blocks: each program read a 16-column strip of the
+weights and each attention program recomputed every head. The kernels here do no matmul with the weights at all.
 
 Layout: the token axes are powers of two, at least 16 (Triton's rule for matmul sides): the DiT pads its
 17 tokens to 32 once and the condition's keys and values once per sampling (`padded_length`); keys past

@@ -24,9 +24,9 @@ def resolve_attention(choice: str, device: jax.Device, dtype: Any, head_dims: Se
     """The backbone attention `choice` ("auto" or one of ATTENTION_IMPLEMENTATIONS) names for a model computing
     in `dtype` on `device` with attention heads of `head_dims`. "auto" is cuDNN's fused kernel on an NVIDIA GPU in
     bf16/fp16 where every head dimension is one it takes on any card (a multiple of 8, at most 128), and XLA's
-    elsewhere: on an H200 cuDNN's ran qwen05b post-training at batch 64 at 1.39x the samples/s of XLA's attention
-    at 32, the largest batch XLA's fits without remat, and on an H100 inference at batch 8 and 64 14-20% faster
-    (BENCHMARKS.md). A named implementation is returned as it is (the caller checks that it can run)."""
+    elsewhere, where each was measured the faster, in training (cuDNN's keeps no probabilities for the backward
+    pass, so twice the batch fits without remat) and at inference (BENCHMARKS.md, Training and Inference). A named
+    implementation is returned as it is (the caller checks that it can run)."""
     if choice not in ATTENTION_CHOICES:
         raise ValueError(f"attention {choice!r}; expected one of {ATTENTION_CHOICES}.")
     if choice != "auto":
@@ -49,8 +49,8 @@ FUSED_ATTENTION_FORWARD = "dot_product_attention_fwd_wrapper"
 def dots_and_fused_attention_saveable(primitive: Any, *args: Any, **params: Any) -> bool:
     """A `jax.checkpoint` policy: keep the weight matmuls' outputs and cuDNN's fused attention forward's (its
     output and softmax statistics, which its backward kernel reads). Otherwise the backward pass reruns that
-    forward kernel in every layer; keeping its output costs one activation per layer (qwen05b post-training on an
-    H100 at batch 96: 1.2% faster for 3.8 GiB, BENCHMARKS.md). With XLA's attention it is
+    forward kernel in every layer; keeping its output costs one activation per layer, for a faster step
+    (BENCHMARKS.md, Training, "Measurements behind the settings"). With XLA's attention it is
     "dots_with_no_batch_dims_saveable"."""
     return (primitive.name == FUSED_ATTENTION_FORWARD
             or jax.checkpoint_policies.dots_with_no_batch_dims_saveable(primitive, *args, **params))
@@ -99,7 +99,7 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
     """
     if implementation == "cudnn" and mask is not None:
         # cuDNN takes the mask as a bias spanning both sequence axes; a key-padding mask (B, 1, 1, S) was
-        # refused ("Bias must have same seq length as QKV", H100, jax 0.11.2).
+        # refused ("Bias must have same seq length as QKV", jax 0.11.2).
         mask = jnp.broadcast_to(mask, mask.shape[:-2] + (q.shape[1], k.shape[1]))
     lengths = None
     if key_length is not None and key_length < k.shape[1]:
@@ -111,7 +111,7 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, mask: jax.Array | Non
 def reduced_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, key_length: int | None = None) -> jax.Array:
     """`attention` of (B, T, heads, head_dim) arrays written as broadcast products and sums, in float32, rather
     than as batched matmuls; keys from `key_length` on are padding. For a few dozen tokens (the DiT's), compiled
-    for an H100, XLA fuses the whole attention (and the split-K sum and bias of the projection before it) into
+    for an NVIDIA GPU, XLA fuses the whole attention (and the split-K sum and bias of the projection before it) into
     one Triton kernel that reads the heads where they lie; the matmul form is five or six kernels with the head
     transposes (bench/gpu_compile.py). The softmax runs over the last axis, which is what lets it fuse. Each
     product is fused into its sum, never stored, so it is for short sequences only: T x S x head_dim terms
@@ -160,7 +160,7 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
 
 def gelu(x: jax.Array, *, approximate: bool) -> jax.Array:
     """GELU; the exact (erf) form computed in float32 as PyTorch computes it for bf16 inputs. `nn.gelu`'s
-    exact form runs in the input's dtype and compiled for an H100 as two kernels where this is one."""
+    exact form runs in the input's dtype and compiles for an NVIDIA GPU as two kernels where this is one."""
     if approximate:
         return nn.gelu(x, approximate=True)
     x32 = x.astype(jnp.float32)
@@ -191,10 +191,10 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
 
 # From this many rows (tokens x sequences) on, a fused q/k/v projection runs as one matmul per column block of its
 # weight, so q, k and v come out as separate arrays instead of as slices of one output, which cuDNN's attention
-# takes only after a copy (5.3 GB written a qwen05b inference step at batch 64, compiled for an H100). None: never.
-# Off by default: on an H200 the split step at batch 64 took 132.0 ms against 129.3 joined, and its training step
-# did not compile within 200 s (BENCHMARKS.md, 2026-12-23). Read when a program is traced, so set it before tracing
-# (the benches' --split-rows).
+# takes only after a copy (gigabytes a qwen05b inference step at batch 64). None: never. Off by default: the split
+# step was measured slower than the joined one (BENCHMARKS.md, Inference, "Measurements behind the defaults"), and its
+# training step had not compiled by well past the joined one's time. Read when a program is traced, so set it before tracing (the benches'
+# --split-rows).
 SPLIT_PROJECTION_ROWS: int | None = None
 
 

@@ -18,10 +18,10 @@ from cronus_jax.model.layers import (Dtype, LayerScale, Mlp, MultiHeadAttention,
 def padded_token_count(images: int, tokens: int, attention_impl: str = "xla") -> int:
     """The token count a ViT's blocks run on: `tokens`, or the next multiple of 8 where images x tokens rows are
     not one. cuBLAS takes bf16 matmuls in row multiples of 8; on DINOv2's 261 tokens at batch 1, compiled for
-    an H100, XLA pads each of a block's four matmul inputs in a kernel of its own (bench/gpu_compile.py).
+    an NVIDIA GPU, XLA pads each of a block's four matmul inputs in a kernel of its own (bench/gpu_compile.py).
     Training batches are multiples of 8 already. With cuDNN's attention an odd count is always padded: jax
     differentiates it only for even sequence lengths ("Unsupported sequence length Q 261, KV 261", jax 0.10.2,
-    compiling DINOv2's training step for an H100), as it passes the kernel a bias placeholder."""
+    compiling DINOv2's training step for a GPU), as it passes the kernel a bias placeholder."""
     if images * tokens % 8 == 0 and not (attention_impl == "cudnn" and tokens % 2):
         return tokens
     return -(-tokens // 8) * 8
@@ -78,8 +78,8 @@ class PatchEmbed(nn.Module):
     """Non-overlapping patches times one matrix: the stride-`patch` convolution as a reshape and a matmul.
 
     Parameters are nn.Conv's (`kernel` (p, p, C, width), `bias`), so checkpoints and importers are unchanged. As a
-    convolution, cuDNN without autotuning took 92 ms for the two towers' kernel gradients in a batch-32 training step
-    on an H100 (BENCHMARKS.md); as a matmul it is an ordinary GEMM.
+    convolution, cuDNN without autotuning ran the towers' kernel gradients slowly in the training step (BENCHMARKS.md,
+    Training, "Measurements behind the settings"); as a matmul it is an ordinary GEMM.
     """
 
     width: int
