@@ -193,8 +193,8 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
 # weight, so q, k and v come out as separate arrays instead of as slices of one output, which cuDNN's attention
 # takes only after a copy (gigabytes a qwen05b inference step at batch 64). None: never. Off by default: the split
 # step was measured slower than the joined one (BENCHMARKS.md, Inference, "Measurements behind the defaults"), and its
-# training step had not compiled by well past the joined one's time. Read when a program is traced, so set it before tracing (the benches'
-# --split-rows).
+# training step had not compiled by well past the joined one's time. Read when a program is traced, so set it
+# before tracing (the benches' --split-rows).
 SPLIT_PROJECTION_ROWS: int | None = None
 
 
