@@ -240,3 +240,57 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_pa
     bad = subprocess.run(cmd[:2] + ["--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: --checkpoint=")
+
+
+class FrameState(NamedTuple):
+    pipeline_state: PS
+    obs: dict
+    info: dict
+    done: jax.Array
+
+
+class FrameEnv(NamedTuple):
+    """A camera that shows each trial its own frames (drawn from its trial id and step), no physics: what a
+    learned policy receives in make_rollout, so its per-trial draws can be compared across batches."""
+
+    task: FakeTask
+    controller: FakeController
+    render_images: bool = True
+    image_size: int = 224
+
+    def _frame(self, trial_id, t):
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.key(5), trial_id), t)
+        return jax.random.randint(key, (self.image_size, self.image_size, 3), 0, 256).astype(jnp.uint8)
+
+    def reset(self, key, trial):
+        false = jnp.zeros((), bool)
+        info = {"task": jnp.zeros((), jnp.int32), **dict.fromkeys(("placed", "grasped", "success", "grasp"), false)}
+        t = jnp.zeros((), jnp.int32)
+        return FrameState(PS(t, trial), {CAMERA: self._frame(trial["trial_id"], t)}, info, false)
+
+    def step(self, state, action):
+        t = state.pipeline_state.step + 1
+        return state._replace(pipeline_state=state.pipeline_state._replace(step=t),
+                              obs={CAMERA: self._frame(state.pipeline_state.trial["trial_id"], t)})
+
+
+def test_a_trials_actions_depend_on_its_id_not_on_its_batch(bundle):
+    """The diffusion noise of a trial comes from (seed, trial id, step) alone: the same trials alone, together
+    and in another order get the same actions, while two trials shown the same frames still draw apart."""
+    env = FrameEnv(FakeTask((CAMERA,), ("put carrot on plate",)), FakeController("open_positive"))
+    loop = policy_loop.learned_policy(Policy.load(bundle, dtype=jnp.float32), env)
+    run = rollout.make_rollout(env, loop, 3, record=("actions",))
+
+    def actions(ids):
+        ids = jnp.asarray(ids, jnp.int32)
+        trials = {"trial_id": ids, "episode_steps": jnp.full(ids.shape, 3, jnp.int32)}
+        return np.asarray(run(trials, jnp.int32(7))["actions"])
+
+    together = actions([3, 8, 12])
+    np.testing.assert_allclose(actions([12, 3, 8]), together[[2, 0, 1]], atol=1e-5)
+    np.testing.assert_allclose(actions([8, 8, 8])[0], together[1], atol=1e-5)
+    alone = actions([8])
+    np.testing.assert_allclose(alone[0], together[1], atol=1e-5)
+    assert not np.allclose(actions([3])[0], actions([4])[0], atol=1e-3)  # other ids: other frames and noise
+    keys = rollout.policy_step_keys(rollout.trial_keys(7, jnp.asarray([3, 8])), jnp.int32(0))
+    assert not np.array_equal(np.asarray(keys[0]), np.asarray(keys[1]))

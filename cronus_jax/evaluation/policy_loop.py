@@ -109,7 +109,7 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
                          gripper=jax.tree_util.tree_map(where, fresh.gripper, ls.gripper),
                          frames=jax.tree_util.tree_map(where, fresh.frames, ls.frames), task=ls.task)
 
-    def step(params: Any, ls: LoopState, state: Any, key: jax.Array) -> tuple[jax.Array, LoopState]:
+    def step(params: Any, ls: LoopState, state: Any, keys: jax.Array) -> tuple[jax.Array, LoopState]:
         ps = state.pipeline_state
         task = state.info["task"].astype(jnp.int32)
         t = ps.step
@@ -123,7 +123,7 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
             frames = robustness.DisturbanceState(images, jnp.ones_like(ls.frames.has_frame))
         images = model_frames(images, config.image_size, settings.crop_area)
         ids, mask = ids_table[task], mask_table[task]
-        action, act_state = act_step(model, params, ls.act, images, ids, mask, key, settings, bounds)  # = serving's
+        action, act_state = act_step(model, params, ls.act, images, ids, mask, keys, settings, bounds)  # = serving's
         grip, gripper = gripper_command(mode, action[:, -1], ls.gripper, t == 0)
         action = jnp.concatenate([action[:, :-1], grip[:, None]], axis=-1)
         return action, LoopState(act_state, gripper, frames, task)

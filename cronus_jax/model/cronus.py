@@ -309,6 +309,8 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
                    guided_steps: int | None = None, unroll: bool = False) -> jax.Array:
     """DDIM with classifier-free guidance: feature chunk (B, M, D) -> normalised actions (B, K, A).
 
+    `rng`: one key per row of the chunk (then a row's sample depends on its own key, never on its batch or its
+    place in it: an evaluation trial's outcome is its own), or one key, from which row i takes `fold_in(rng, i)`.
     The conditional and unconditional predictions share one batched DiT call, and the condition's keys and
     values for the DiT's cross-attention are projected once for every step. Guidance covers the whole
     chunk unless `guided_steps` is set: then only the first `guided_steps` actions of the chunk are guided
@@ -334,9 +336,9 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
             return guided
         return jnp.where((jnp.arange(x.shape[1]) < guided_steps)[None, :, None], guided, eps[:b])
 
-    k_init, k_eta = jax.random.split(rng)
-    noise = jax.random.normal(k_init, (b, c.decoder.chunk_length, c.decoder.action_dim), jnp.float32)
-    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, k_eta, unroll)
+    keys = jax.vmap(jax.random.split)(diffusion.row_keys(rng, b))  # (B, 2) keys: initial noise, eta noise
+    noise = diffusion.normal_rows(keys[:, 0], (c.decoder.chunk_length, c.decoder.action_dim))
+    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, keys[:, 1], unroll)
 
 
 def release_guided_steps(config: CronusConfig) -> int:

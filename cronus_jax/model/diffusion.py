@@ -103,13 +103,38 @@ def ddpm_step(schedule: Schedule, x: jax.Array, i: jax.Array, eps: jax.Array, no
     return mean + jnp.where(i > 0, std, 0.0) * noise
 
 
+def is_row_keys(rng: jax.Array) -> bool:
+    """Whether `rng` is a batch of keys (typed keys (B,), or raw uint32 keys (B, 2)) rather than one key."""
+    typed = jnp.issubdtype(rng.dtype, jax.dtypes.prng_key)
+    return rng.ndim == (1 if typed else 2)
+
+
+def row_keys(rng: jax.Array, rows: int) -> jax.Array:
+    """One key per row: `rng` itself if it is a batch of `rows` keys, else row i's key is `fold_in(rng, i)`.
+
+    Per-row keys make a row's draws depend on its own key alone, never on the batch it sits in."""
+    if is_row_keys(rng):
+        if rng.shape[0] != rows:
+            raise ValueError(f"{rng.shape[0]} row keys for {rows} rows; expected one key per row.")
+        return rng
+    return jax.vmap(lambda i: jax.random.fold_in(rng, i))(jnp.arange(rows))
+
+
+def normal_rows(keys: jax.Array, shape: tuple[int, ...], dtype=jnp.float32) -> jax.Array:
+    """(B,) row keys -> (B, *shape) standard normal draws, row i from key i only."""
+    return jax.vmap(lambda k: jax.random.normal(k, shape, dtype))(keys)
+
+
 def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.Array, unroll: bool = False
             ) -> jax.Array:
+    """`rng`: one key, or one key per row (then each row's fresh noise depends on its key alone)."""
     b = noise.shape[0]
+    keys = row_keys(rng, b)
 
     def body(x, i):
         eps = eps_fn(x, schedule.timesteps[jnp.full((b,), i, jnp.int32)])
-        fresh = jax.random.normal(jax.random.fold_in(rng, i), x.shape, x.dtype)
+        step_keys = jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)
+        fresh = normal_rows(step_keys, x.shape[1:], x.dtype)
         return step(schedule, x, i, eps, fresh), None
 
     x, _ = jax.lax.scan(body, noise, jnp.arange(int(schedule.betas.shape[0]) - 1, -1, -1), unroll=unroll)

@@ -4,7 +4,11 @@ control steps); nothing returns to the host per step.
 A policy here is a pair of pure functions over a batch, plus the arrays it reads::
 
     init(batch_size) -> policy_state
-    step(params, policy_state, env_state, key) -> (actions (B, 7), policy_state)
+    step(params, policy_state, env_state, keys) -> (actions (B, 7), policy_state)
+
+``keys`` holds one key per trial, (B, 2) uint32, drawn from (seed, trial id, control step) alone: a trial's
+draws (a learned policy's diffusion noise, the random baseline's actions) never depend on the batch size or
+on the trial's place in the batch.
 
 ``params`` (a learned policy's weights; None for the baselines) enter the jitted rollout as an argument,
 never as constants folded into the program.
@@ -50,13 +54,15 @@ def expert_policy(env: ManipulationEnv) -> BatchPolicy:
 
 def random_policy(max_step: float = 0.03, max_turn: float = 0.1) -> BatchPolicy:
     """Uniform deltas within the expert's bounds and a random open/close command: the floor."""
-    def step(params, ps, state, key):
-        b = state.done.shape[0]
+    def one(key):
         k1, k2, k3 = jax.random.split(key, 3)
-        xyz = jax.random.uniform(k1, (b, 3), minval=-max_step, maxval=max_step)
-        rpy = jax.random.uniform(k2, (b, 3), minval=-max_turn, maxval=max_turn)
-        grip = jnp.where(jax.random.bernoulli(k3, 0.5, (b, 1)), 1.0, -1.0)
-        return jnp.concatenate([xyz, rpy, grip], -1), ps
+        xyz = jax.random.uniform(k1, (3,), minval=-max_step, maxval=max_step)
+        rpy = jax.random.uniform(k2, (3,), minval=-max_turn, maxval=max_turn)
+        grip = jnp.where(jax.random.bernoulli(k3, 0.5, (1,)), 1.0, -1.0)
+        return jnp.concatenate([xyz, rpy, grip], -1)
+
+    def step(params, ps, state, keys):
+        return jax.vmap(one)(keys), ps
 
     return BatchPolicy(init=lambda b: jnp.zeros((b,)), step=step)
 
@@ -70,6 +76,14 @@ def default_batch_size(elsewhere: int) -> int:
 def trial_keys(seed: int, trial_ids: jax.Array) -> jax.Array:
     """One key per trial from (seed, trial id): a rerun, or another policy, meets the same draws."""
     return jax.vmap(lambda t: jax.random.fold_in(jax.random.PRNGKey(seed), t))(trial_ids)
+
+
+POLICY_STREAM = 1  # folded into a trial's key for its policy's draws, apart from the env's reset draws
+
+
+def policy_step_keys(trial_key: jax.Array, t: jax.Array) -> jax.Array:
+    """(B, 2) trial keys, control step t -> the policy's keys for that step, one per trial."""
+    return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, POLICY_STREAM), t))(trial_key)
 
 
 def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: tuple[str, ...] = ()):
@@ -94,8 +108,7 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 
         def decide(state, ps, t):
             """The policy's actions and the step's recorded rows, before the physics moves on."""
-            key = jax.random.fold_in(jax.random.PRNGKey(seed), t)
-            actions, ps = policy.step(params, ps, state, key)
+            actions, ps = policy.step(params, ps, state, policy_step_keys(keys, t))
             out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
                    **(policy.record(ps) if policy.record else {})}
             return actions, ps, {k: out[k][rows] for k in record}
