@@ -140,3 +140,20 @@ def test_fused_attention_policy_keeps_cudnn_attention_forward_out_of_the_backwar
     assert plain > 0
     assert forward_kernels("dots_and_fused_attention_saveable") == plain
     assert forward_kernels("dots_with_no_batch_dims_saveable") > plain
+
+
+def test_lr_scales_by_path_scale_each_parts_first_step():
+    """'backbone/vision=0.1,dit=0': AdamW's first step moves each coordinate by lr x its part's scale; unmatched
+    parts keep the lr, and the clip's norm stays global (the same gradients clipped together)."""
+    tx, _ = make_optimizer(_optim(lr_scales="backbone/vision=0.1,dit=0"), 10, PARAMS)
+    updates, _ = tx.update(_grads(100.0), tx.init(PARAMS), PARAMS)
+    np.testing.assert_allclose(np.asarray(updates["params"]["backbone"]["vision"]["w"]), -4e-6, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(updates["params"]["backbone"]["llm"]["w"]), -4e-5, rtol=1e-4)
+    assert np.all(np.asarray(updates["params"]["dit"]["w"]) == 0)
+    frozen, _ = make_optimizer(_optim(lr_scales="llm=0.5", freeze=("params/dit",)), 10, PARAMS)
+    updates, _ = frozen.update(_grads(), frozen.init(PARAMS), PARAMS)
+    assert np.all(np.asarray(updates["params"]["dit"]["w"]) == 0)
+    np.testing.assert_allclose(np.asarray(updates["params"]["backbone"]["llm"]["w"]), -2e-5, rtol=1e-4)
+    for bad in ("backbone", "backbone=fast", "=0.1", "backbone=-1", "(=0.1"):
+        with pytest.raises(ConfigError, match="optim.lr_scales"):
+            make_optimizer(_optim(lr_scales=bad), 10, PARAMS)

@@ -57,6 +57,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.optim.b1, c.optim.b2, c.optim.eps = 0.9, 0.999, 1e-8
     c.optim.grad_accum = 1
     c.optim.freeze = ()  # regexes over 'params/backbone/vision/...'
+    # 'pattern=scale,...': the lr of the parameters whose path matches, times scale (first match), e.g. 'backbone=0.1'
+    c.optim.lr_scales = ""
     c.optim.ema_decay = ml_collections.config_dict.placeholder(float)
 
     c.train = ml_collections.ConfigDict()

@@ -1,5 +1,5 @@
-"""The optimiser: AdamW with the release's defaults, global-norm clipping, optional freezing by parameter
-path, gradient accumulation, and the learning-rate schedule."""
+"""The optimiser: AdamW with the release's defaults, global-norm clipping, optional freezing and learning-rate
+scales by parameter path, gradient accumulation, and the learning-rate schedule."""
 
 from __future__ import annotations
 
@@ -44,6 +44,42 @@ def frozen_labels(params: Any, patterns: Sequence[str]) -> Any:
         lambda path, _: "frozen" if any(c.search(path_string(path)) for c in compiled) else "train", params)
 
 
+def parse_lr_scales(text: str) -> tuple[tuple[str, float], ...]:
+    """'pattern=scale,...' (patterns are regexes over 'params/backbone/...') -> ((pattern, scale), ...)."""
+    out = []
+    for entry in (e.strip() for e in str(text or "").split(",")):
+        if not entry:
+            continue
+        pattern, sep, value = entry.rpartition("=")
+        try:
+            scale = float(value) if sep and pattern else float("nan")
+        except ValueError:
+            scale = float("nan")
+        if not scale >= 0:
+            raise ConfigError(f"optim.lr_scales entry {entry!r}; expected 'pattern=scale' with a scale >= 0, "
+                              "e.g. 'backbone=0.1'.")
+        try:
+            re.compile(pattern)
+        except re.error as e:
+            raise ConfigError(f"optim.lr_scales pattern {pattern!r} is not a valid regular expression ({e}).") from None
+        out.append((pattern, scale))
+    return tuple(out)
+
+
+def part_labels(params: Any, freeze: Sequence[str], lr_scales: Sequence[tuple[str, float]]) -> Any:
+    """Each parameter's optimiser: 'frozen' where a freeze pattern matches its path, else 'lr*<scale>' of the first
+    lr_scales pattern that matches (scale 1 where none does)."""
+    frozen = frozen_labels(params, freeze)
+
+    def label(path, frozen_label):
+        if frozen_label == "frozen":
+            return "frozen"
+        name = path_string(path)
+        return f"lr*{next((s for p, s in lr_scales if re.search(p, name)), 1.0):g}"
+
+    return jax.tree_util.tree_map_with_path(label, frozen)
+
+
 def make_optimizer(optim: Any, total_steps: int, params: Any) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """-> (the transformation, its lr schedule). `params` may be abstract (only paths are read)."""
     if float(optim.clip) <= 0:
@@ -51,16 +87,24 @@ def make_optimizer(optim: Any, total_steps: int, params: Any) -> tuple[optax.Gra
     if int(optim.grad_accum) < 1:
         raise ConfigError(f"optim.grad_accum={optim.grad_accum} must be >= 1.")
     schedule = learning_rate(optim, total_steps)
-    tx = optax.chain(
-        optax.clip_by_global_norm(float(optim.clip)),
-        optax.adamw(schedule, b1=float(optim.b1), b2=float(optim.b2), eps=float(optim.eps),
-                    weight_decay=float(optim.weight_decay)),
-    )
-    if optim.freeze:
-        labels = frozen_labels(params, tuple(optim.freeze))
-        if "train" not in jax.tree_util.tree_leaves(labels):
-            raise ConfigError(f"optim.freeze={list(optim.freeze)} freezes every parameter; nothing would train.")
-        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+
+    def adamw(scale: float) -> optax.GradientTransformation:
+        lr = schedule if scale == 1.0 else (lambda step: scale * schedule(step))
+        return optax.adamw(lr, b1=float(optim.b1), b2=float(optim.b2), eps=float(optim.eps),
+                           weight_decay=float(optim.weight_decay))
+
+    lr_scales = parse_lr_scales(optim.get("lr_scales", ""))
+    labels = part_labels(params, tuple(optim.freeze), lr_scales)
+    names = set(jax.tree_util.tree_leaves(labels))
+    if names == {"frozen"}:
+        raise ConfigError(f"optim.freeze={list(optim.freeze)} freezes every parameter; nothing would train.")
+    if names == {"lr*1"}:
+        tx = optax.chain(optax.clip_by_global_norm(float(optim.clip)), adamw(1.0))
+    else:  # one AdamW per learning-rate scale; the clip's norm is global over the parameters that train
+        per_part = lambda trained: optax.multi_transform(  # noqa: E731
+            {n: optax.set_to_zero() if n == "frozen" else trained(n) for n in names}, labels)
+        tx = optax.chain(per_part(lambda n: optax.identity()), optax.clip_by_global_norm(float(optim.clip)),
+                         per_part(lambda n: adamw(float(n[3:]))))
     if int(optim.grad_accum) > 1:
         tx = optax.MultiSteps(tx, every_k_schedule=int(optim.grad_accum))
     return tx, schedule
