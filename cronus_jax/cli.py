@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import importlib.abc
+import importlib.machinery
+import io
+import logging
 import os
 import re
 import sys
+import threading
 from typing import Callable
 
 from absl import app, flags
@@ -13,6 +20,106 @@ from cronus_jax.model.config import ConfigError
 
 
 CACHE_ENV = "CRONUS_JAX_CACHE"
+VERBOSE_ENV = "CRONUS_JAX_VERBOSE"  # set to 1 to keep every library's start-up lines (`quiet_startup`)
+
+# Whole stderr records that native libraries print on every normal CPU run and that report no fault: absl's notice
+# that C++ logging is not initialised yet, C++ INFO records (TensorFlow's probes for CUDA, its oneDNN notice), and
+# two TensorFlow warnings: grappler's cost model not knowing an op, and a prefetched element waiting for its
+# consumer (the training step, compiling). Python's log records and every other warning pass.
+_NATIVE_NOISE = re.compile(
+    rb"WARNING: All log messages before absl::InitializeLog\(\) is called are written to STDERR\n"
+    rb"|I\d{4} \d\d:\d\d:\d+\.\d+ +\d+ [\w.]+\.cc:\d+\] [^\n]*\n"
+    rb"|W\d{4} \d\d:\d\d:\d+\.\d+ +\d+ (?:op_level_cost_estimator\.cc:\d+\] Error in PredictCost\(\)"
+    rb"|prefetch_dataset_op\.cc:\d+\] SEVERE STARVATION: Element UID \d+ in buffer '[^'\n]*' sat unconsumed)[^\n]*\n")
+_RECORD_START = re.compile(rb"(?:WARNING: All log messages|[IW]\d{4} \d\d:\d\d:\d+\.\d+ )[^\n]*\Z")
+
+
+class _QuietWarpImport(importlib.abc.MetaPathFinder):
+    """Imports MJX's optional Warp backend without its printed notes that Warp is not installed (MJX then runs on
+    JAX, as this project uses it); anything else the module prints is kept."""
+
+    MODULE = "mujoco.mjx.warp"
+    ABSENT = re.compile(r"Failed to import (mujoco_)?warp: No module named 'warp'")
+
+    def find_spec(self, name, path, target=None):
+        if name != self.MODULE:
+            return None
+        spec = importlib.machinery.PathFinder.find_spec(name, path)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        execute = spec.loader.exec_module
+
+        def exec_module(module) -> None:
+            printed = io.StringIO()
+            try:
+                with contextlib.redirect_stdout(printed):
+                    execute(module)
+            finally:
+                sys.stdout.writelines(line for line in printed.getvalue().splitlines(keepends=True)
+                                      if not self.ABSENT.match(line))
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+
+class _NoGpuPluginError(logging.Filter):
+    """Drops JAX's report that its CUDA plugin could not start, on a machine with no NVIDIA device."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Jax plugin configuration error")
+
+
+def _filter_native_stderr() -> None:
+    """Route file descriptor 2 through a thread that drops _NATIVE_NOISE records and passes everything else on as it
+    comes (progress bars included); at exit the descriptor is restored and what is left is passed on."""
+    try:
+        original = os.dup(2)
+        read_end, write_end = os.pipe()
+    except OSError:
+        return
+    sys.stderr.flush()
+    os.dup2(write_end, 2)
+    os.close(write_end)
+
+    def write(data: bytes) -> None:
+        while data:
+            data = data[os.write(original, data):]
+
+    def pump() -> None:
+        held = b""
+        while chunk := os.read(read_end, 1 << 16):
+            held = _NATIVE_NOISE.sub(b"", held + chunk)
+            start = _RECORD_START.search(held)  # a record still being written: wait for its line end
+            cut = start.start() if start else len(held)
+            write(held[:cut])
+            held = held[cut:]
+        write(held)
+        os.close(read_end)
+
+    thread = threading.Thread(target=pump, name="stderr-filter", daemon=True)
+    thread.start()
+
+    def restore() -> None:
+        sys.stderr.flush()
+        os.dup2(original, 2)  # closes this process's write end of the pipe, so the thread reads to the end
+        thread.join(timeout=2.0)
+
+    atexit.register(restore)
+
+
+def quiet_startup() -> None:
+    """Keep a normal run's output to the progress bar, the results and real warnings: MJX's notes that its optional
+    Warp backend is absent, TensorFlow's and absl's C++ start-up records (`_NATIVE_NOISE`) and, where the machine
+    has no NVIDIA device, JAX's traceback for its CUDA plugin are left out. Call before TensorFlow, MJX or JAX's
+    backends are loaded. `CRONUS_JAX_VERBOSE=1` keeps everything."""
+    if os.environ.get(VERBOSE_ENV, "") not in ("", "0"):
+        return
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    if not any(isinstance(finder, _QuietWarpImport) for finder in sys.meta_path):
+        sys.meta_path.insert(0, _QuietWarpImport())
+    if not os.path.exists("/dev/nvidiactl"):
+        logging.getLogger("jax._src.xla_bridge").addFilter(_NoGpuPluginError())
+    _filter_native_stderr()
 
 
 def enable_compilation_cache(min_compile_time_s: float = 1.0) -> str | None:
@@ -83,8 +190,9 @@ def parse_flags(argv: list[str]) -> list[str]:
 
 
 def run(main: Callable[[list[str]], None]) -> None:
-    """`app.run(main)` with the persistent compilation cache on, printing a user's configuration mistake as
-    one line instead of a traceback."""
+    """`app.run(main)` with the persistent compilation cache on and the start-up chatter of libraries left out
+    (`quiet_startup`), printing a user's configuration mistake as one line instead of a traceback."""
+    quiet_startup()
 
     def guarded(argv: list[str]) -> None:
         enable_compilation_cache()
