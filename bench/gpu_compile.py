@@ -12,9 +12,9 @@ XLA can compile for a GPU that is described (a GpuTargetConfigProto) rather than
 the compile-only devices of a topology (`jax.experimental.topologies`). The program is the one the card would
 run, except that nothing is autotuned: every matmul keeps XLA's default, a Triton GEMM, where on the card
 about 100 of qwen05b's became cuBLAS calls. `hlo_launches` counts the operations one step executes, by kind
-and, from their JAX source paths, by model part. On an H100 the qwen05b step at batch 1 executed 4,779
-(2026-12-17); compiled here the same program has 4,802 (BENCHMARKS.md). Since a batch-1 step costs about
-3.3 us per operation on that card, levers that cut kernels can be weighed with no GPU lent, and every
+and, from their JAX source paths, by model part. On an H100 the qwen05b step at batch 1 executed 4,779;
+compiled here the same program has 4,802 (BENCHMARKS.md, Inference). Since a batch-1 step costs a few
+microseconds per operation on that card, levers that cut kernels can be weighed with no GPU at hand, and every
 Triton kernel, the Pallas DiT kernels included, is compiled down to the card's machine code.
 
 Needs the CUDA plugin matching jaxlib (the test extra has it: `pip install jax-cuda12-plugin==<jax version>`);
@@ -158,9 +158,9 @@ def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
 
 def planned_memory(compiled) -> dict:
     """The compiled program's buffer plan, in GiB: its arguments (for a training step, the state and the batch),
-    its scratch, and its peak, arguments included; what says whether a batch may fit the card before a GPU is
-    lent. It is this process's XLA, autotuning nothing: for stage 1 without remat an H100 running jax 0.11.2 asked
-    for 1.2-1.34x this scratch (BENCHMARKS.md, 2026-12-25), so such a plan is a lower bound."""
+    its scratch, and its peak, arguments included; what says whether a batch may fit the card before it runs
+    there. It is this process's XLA, autotuning nothing: for stage 1 without remat an H100 running jax 0.11.2 asked
+    for 1.2-1.34x this scratch (BENCHMARKS.md, Training), so such a plan is a lower bound."""
     stats = compiled.memory_analysis()
     # On a GPU the scratch is one allocation beside the arguments and the outputs not donated into them. With
     # serial CUDA graphs that sum is XLA's own peak; with concurrent ones XLA's peak leaves the scratch out.

@@ -8,7 +8,7 @@ Nothing is compiled or allocated, so it plans a GPU's batch sizes on the CPU:
 
 State plus residuals is a lower bound of the step's peak: the backward's working set of one layer and XLA's
 temporaries come on top. (XLA's CPU buffer assignment is no guide here: it plans more memory with remat than
-without, BENCHMARKS.md.) The last line printed is the whole result as one JSON object.
+without.) The last line printed is the whole result as one JSON object.
 """
 
 from __future__ import annotations

@@ -133,7 +133,7 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
     Scanning puts one copy of the layer in the compiled program instead of one per layer. The parameter
     tree keeps its per-layer layout (importers and checkpoints are unchanged): the stacking, and the
     unstacking of gradients, happen inside the jitted function. On CPU that makes a forward's compile time
-    flat in depth but not a training step's (BENCHMARKS.md). The parameters must exist, so not while
+    flat in depth but not a training step's. The parameters must exist, so not while
     initialising. `args` are the same for every layer.
     """
     if not scan or not layers:
@@ -145,7 +145,7 @@ def run_layers(layers: Sequence[nn.Module], x: jax.Array, *args: Any, scan: bool
 
     def stack(path, *leaves):
         # Matmul kernels are stacked in the compute dtype, to which each layer's Dense casts them anyway: the
-        # backward pass keeps the stack, and in bf16 it takes half the memory (BENCHMARKS.md).
+        # backward pass keeps the stack, and in bf16 it takes half the memory.
         if compute_dtype is not None and getattr(path[-1], "key", None) == "kernel":
             leaves = [leaf.astype(compute_dtype) for leaf in leaves]
         return jnp.stack(leaves)
