@@ -31,6 +31,9 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.data.sim_tasks = "spoon_on_towel,carrot_on_plate,stack_cube"  # the 60-step tasks: quick to generate
     c.data.sim_image_size = 224
     c.data.sim_max_steps = 40  # the experts finish in ~20 steps; simulating the full 60 costs 50% more
+    # how data.source="sim" is read: "rlds" (written as RLDS, read through tf.data), "arrays" (kept as arrays and
+    # batched on the accelerator, cronus_jax/data/resident.py: no TensorFlow needed), "auto" (rlds when TF imports)
+    c.data.sim_reader = "auto"
     c.data.prompt_length = 96  # byte-level prompts of the synthetic source are ~80 tokens
     c.data.seed = 0
     # data.source="rlds": a mixture of RLDS datasets on local disk (cronus_jax/data/pipeline.py)

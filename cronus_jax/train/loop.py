@@ -89,6 +89,13 @@ DATA_SOURCES = ("sim", "synthetic", "rlds")
 def make_source(config: Any, p: Plan) -> BatchSource:
     if config.data.source not in DATA_SOURCES:
         raise ConfigError(f"data.source={config.data.source!r}; expected one of {DATA_SOURCES}.")
+    from cronus_jax.data import resident  # TensorFlow-free
+
+    reader = resident.check_sim_reader(str(config.data.get("sim_reader", "auto")))
+    # "arrays": demonstrations generated in this process and batched on the device, with no TensorFlow
+    if config.data.source == "sim" and resident.resolve_sim_reader(reader) == "arrays":
+        return resident.source_from_config(config.data, p.stage, p.model_config, jax.process_index(),
+                                           jax.process_count())
     if config.data.source in ("rlds", "sim"):
         from cronus_jax.data.pipeline import source_from_config  # imports TensorFlow, so only when asked for
 
