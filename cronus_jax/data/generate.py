@@ -1,6 +1,6 @@
 """Write scripted-expert demonstrations of a simulator suite as an RLDS dataset.
 
-    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/
+    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/ [--trials demonstration --diverse]
 
 writes `data/sim_widowx_bridge/1.0.0/` in the bridge_dataset layout (google_* suites: fractal layout, libero_*
 suites: LIBERO layout), with `dataset_statistics.json`, ready for
@@ -22,6 +22,7 @@ import sys
 from typing import Callable, Iterator
 
 ROLLOUT_MODULE = "cronus_jax.sim.rollout"
+TRIAL_SETS = ("evaluation", "demonstration")  # cronus_jax.sim.rollout.TRIAL_SETS, without importing MuJoCo
 
 
 class SimulatorUnavailable(RuntimeError):
@@ -58,8 +59,10 @@ def layout_cameras(episodes: Iterator[dict], primary: str, cameras: tuple[str, .
 
 def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: int = 256,
              force: bool = False, tasks: tuple[str, ...] | None = None, batch_size: int = 16,
-             max_steps: int | None = None) -> dict:
-    """Roll out the suite's experts and write them; returns a summary (path, episodes, transitions)."""
+             max_steps: int | None = None, trials: str = "evaluation", diverse: bool = False) -> dict:
+    """Roll out the suite's experts and write them; returns a summary (path, episodes, transitions).
+    `trials` ("evaluation" or "demonstration") and `diverse` choose the layouts and the demonstrator styles
+    (``expert_episodes``); demonstration trials keep the evaluation trials out of the training data."""
     from cronus_jax.data import oxe
 
     layout = oxe.layout_for_suite(suite)  # checks the suite before anything is imported or simulated
@@ -67,6 +70,8 @@ def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: 
         raise ValueError(f"--episodes={episodes} must be >= 1.")
     if image_size < 1:
         raise ValueError(f"--image-size={image_size} must be >= 1.")
+    if trials not in TRIAL_SETS:
+        raise ValueError(f"--trials={trials!r}; expected one of {', '.join(TRIAL_SETS)}.")
     rollouts = expert_episodes_function(suite)
     from cronus_jax.data import rlds, writer  # TensorFlow, only once there is something to write
 
@@ -76,6 +81,10 @@ def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: 
     options = {"tasks": tuple(tasks)} if tasks else {}
     if max_steps:
         options["max_steps"] = int(max_steps)
+    if trials != "evaluation":  # passed only when asked for: the defaults reach simulators that predate them
+        options["trials"] = trials
+    if diverse:
+        options["diverse"] = True
     stream = layout_cameras(rollouts(suite, episodes, seed, image_size, batch_size=batch_size, **options),
                             spec.required_cameras[0], spec.cameras)
     path = writer.write_dataset(stream, layout, out, name=name, force=force)
@@ -96,13 +105,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default="", help="comma-separated tasks of the suite (default: all)")
     parser.add_argument("--batch-size", type=int, default=16, help="trials simulated together")
     parser.add_argument("--max-steps", type=int, default=0, help="simulate at most this many steps (0: the episode)")
+    parser.add_argument("--trials", default="evaluation", choices=TRIAL_SETS,
+                        help="the suite's evaluation trials, or demonstration trials drawn apart from them")
+    parser.add_argument("--diverse", action="store_true",
+                        help="vary the expert's speed, hover height and hand noise, and push it off course in some "
+                             "episodes (it records its clean commands)")
     args = parser.parse_args(argv)
     from cronus_jax.data import DatasetError
 
     try:
         summary = generate(args.suite, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
                            force=args.force, tasks=tuple(t for t in args.tasks.split(",") if t),
-                           batch_size=args.batch_size, max_steps=args.max_steps or None)
+                           batch_size=args.batch_size, max_steps=args.max_steps or None, trials=args.trials,
+                           diverse=args.diverse)
     except (SimulatorUnavailable, DatasetError, FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -82,6 +82,18 @@ class Task:
     workspace: tuple = ((0.05, -0.35, 0.0), (0.55, 0.35, 0.35))
     base_qpos: np.ndarray | None = None
     base_mocap: tuple | None = None
+    # (count, seed, tasks=None, start=0) -> trials in ``trials``' keys, none of them one of ``trials``: layouts to
+    # demonstrate on without demonstrating on the test set (None: the suite has none)
+    demonstration_trials: Callable | None = None
+
+    def draw_demonstration_trials(self, count: int, seed: int, tasks: tuple[int, ...] | None = None,
+                                  start: int = 0) -> dict:
+        """The suite's demonstration trials ``start .. start + count`` of the stream `seed`, over task ids
+        `tasks` (default: all); a ValueError for a suite that has none."""
+        if self.demonstration_trials is None:
+            raise ValueError(f"suite {self.name!r} has no demonstration trials; expected its Task to set "
+                             "demonstration_trials (only its evaluation trials exist).")
+        return self.demonstration_trials(count, seed, tasks=tasks, start=start)
 
 
 class ManipulationEnv:

@@ -21,7 +21,7 @@ baselines; learned policies come from the evaluation package.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,6 +50,48 @@ def expert_policy(env: ManipulationEnv) -> BatchPolicy:
         return jax.vmap(lambda i, e: experts.expert_step(i, e, offset, open_cmd, close_cmd))(info, es)
 
     return BatchPolicy(init=lambda b: jax.vmap(lambda _: experts.expert_init())(jnp.arange(b)), step=step)
+
+
+class DemonstratorState(NamedTuple):
+    expert: experts.ExpertState  # (B,) each
+    commanded: jax.Array  # (B, 7): the last step's commanded actions, which ``record`` hands to the rollout
+
+
+def _per_trial_keys(keys: jax.Array, state: Any) -> jax.Array:
+    """The rollout's (B, 2) keys as they are; a single (2,) key, one per step for the whole batch, is folded
+    with each trial's id instead, so every trial still draws its own noise."""
+    if keys.ndim == 2:
+        return keys
+    return jax.vmap(lambda t: jax.random.fold_in(keys, t))(state.info["trial_id"])
+
+
+def demonstration_policy(env: ManipulationEnv) -> BatchPolicy:
+    """The scripted expert in each trial's demonstrator style (``experts.demonstration_styles``, whose keys the
+    trials must carry): it executes the command plus the style's noise and push, and ``record`` gives
+    ``"commanded"`` (B, 7), the clean command at the visited state that demonstration data stores as the
+    action (``"actions"`` stays the executed one). Noise comes from each trial's own key of the step."""
+    mode = env.controller.gripper_mode
+    open_cmd, close_cmd = {"open_positive": (1.0, -1.0), "close_positive": (-1.0, 1.0)}.get(mode, (-1.0, 1.0))
+    offset = env.task.robot.grasp_offset
+
+    def init(b):
+        return DemonstratorState(expert=jax.vmap(lambda _: experts.expert_init())(jnp.arange(b)),
+                                 commanded=jnp.zeros((b, env.action_size), jnp.float32))
+
+    def step(params, ps, state, keys):
+        trial = state.pipeline_state.trial
+        missing = [k for k in experts.STYLE_KEYS if k not in trial]
+        if missing:
+            raise ValueError(f"the demonstration policy's trials lack {', '.join(missing)}; expected each trial to "
+                             "carry a style from experts.demonstration_styles.")
+        style = {k: trial[k] for k in experts.STYLE_KEYS}
+        info = jax.vmap(env.privileged)(state)
+        one = lambda i, e, st, t, k: experts.styled_step(i, e, st, t, k, offset, open_cmd, close_cmd)  # noqa: E731
+        executed, commanded, es = jax.vmap(one)(info, ps.expert, style, state.pipeline_state.step,
+                                                _per_trial_keys(keys, state))
+        return executed, DemonstratorState(expert=es, commanded=commanded)
+
+    return BatchPolicy(init=init, step=step, record=lambda ps: {"commanded": ps.commanded})
 
 
 def random_policy(max_step: float = 0.03, max_turn: float = 0.1) -> BatchPolicy:
@@ -220,9 +262,13 @@ def dataset_actions(actions: np.ndarray, gripper_mode: str) -> np.ndarray:
     return np.concatenate([actions[:, :6], (actions[:, 6:] + 1.0) / 2.0], axis=-1)
 
 
+TRIAL_SETS = ("evaluation", "demonstration")
+
+
 def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 224, batch_size: int = 16,
                     successful_only: bool = True, tail_steps: int = 3, tasks: tuple[str, ...] | None = None,
-                    max_steps: int | None = None) -> Iterator[dict]:
+                    max_steps: int | None = None, trials: str = "evaluation", diverse: bool = False
+                    ) -> Iterator[dict]:
     """Scripted-expert demonstrations for the data writer, as canonical episode dicts::
 
         {"images": {camera: (T, H, W, 3) uint8}, "state": (T, 7) xyz, rpy (from home), gripper opening (1 open),
@@ -233,44 +279,88 @@ def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 
     `tail_steps` control steps after its first success (as a teleoperator stops), and failed ones are
     skipped unless `successful_only` is False. `max_steps` simulates fewer steps than the episode length
     (the experts finish in about 20), which makes generation proportionally cheaper.
+
+    `trials` picks the layouts: "evaluation", the suite's own trials (those a policy is measured on), or
+    "demonstration", the suite's stream of demonstration trials `seed` (``Task.draw_demonstration_trials``),
+    none of which is an evaluation trial. `diverse` gives every episode a demonstrator style
+    (``experts.demonstration_styles`` of stream `seed`: speed, hover height, a shaky hand, in some episodes a
+    push the expert recovers from) through ``demonstration_policy``; the episode's action is then the clean
+    command at each visited state, not the executed one.
     """
     from cronus_jax.sim.tasks import make_task
 
+    if trials not in TRIAL_SETS:
+        raise ValueError(f"trials={trials!r}; expected one of {', '.join(TRIAL_SETS)}.")
     env = ManipulationEnv(make_task(suite), render_images=True, image_size=image_size)
     names = env.task.task_names
     unknown = sorted(set(tasks or ()) - set(names))
     if unknown:
         raise ValueError(f"tasks {', '.join(unknown)} are not in suite {suite!r}; expected some of {', '.join(names)}.")
-    order = interleaved_trials(np.asarray(env.task.trials["task"]),
-                               [i for i, n in enumerate(names) if not tasks or n in tasks])
-    policy = expert_policy(env)
+    task_ids = [i for i, n in enumerate(names) if not tasks or n in tasks]
+    batches = episode_batches(env, trials, task_ids, seed, batch_size, diverse)
+    policy = demonstration_policy(env) if diverse else expert_policy(env)
+    action_key = "commanded" if diverse else "actions"
     cams = env.task.cameras
-    record = ("actions", "proprio", "placed", *cams)
-    steps = int(np.max(np.asarray(env.task.trials["episode_steps"])[order]))
+    record = (action_key, "proprio", "placed", *cams)
+    steps = int(np.max(batches.episode_steps))
     steps = min(steps, max_steps) if max_steps else steps
     rollout = make_rollout(env, policy, steps, record)
     made, rnd = 0, 0
     while made < episodes:
-        ids = order[(np.arange(batch_size) + rnd * batch_size) % len(order)]
-        trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
-        out = jax.device_get(rollout(trials, jnp.int32(seed + rnd)))
+        batch = batches.draw(rnd)
+        out = jax.device_get(rollout(jax.tree_util.tree_map(jnp.asarray, batch), jnp.int32(seed + rnd)))
         rnd += 1
-        for i, tid in enumerate(ids):
+        for i, tid in enumerate(batch["trial_id"]):
             if made >= episodes:
                 break
             placed = np.asarray(out["placed"][i])
             ok = bool(placed.any())
             if successful_only and not ok:
                 continue
-            length = min(int(env.task.trials["episode_steps"][tid]), steps)
+            length = min(int(batch["episode_steps"][i]), steps)
             if ok:
                 length = min(length, int(np.argmax(placed)) + tail_steps)
             proprio = np.asarray(out["proprio"][i, :length])
-            task = int(env.task.trials["task"][tid])
+            task = int(batch["task"][i])
             yield {"images": {c: np.asarray(out[c][i, :length]) for c in cams},
                    "state": np.concatenate([proprio[:, :6], 1.0 - proprio[:, 6:7]], -1).astype(np.float32),
-                   "action": dataset_actions(np.asarray(out["actions"][i, :length], np.float32),
+                   "action": dataset_actions(np.asarray(out[action_key][i, :length], np.float32),
                                              env.controller.gripper_mode),
                    "instruction": env.task.instructions[task], "task": env.task.task_names[task],
                    "trial_id": int(tid), "success": ok}
             made += 1
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeBatches:
+    """Where ``expert_episodes`` takes its trials from: ``draw(round)`` -> that round's batch (a dict of numpy
+    (batch_size, ...) arrays in the suite's trial keys, plus the style keys when diverse); ``episode_steps``
+    bounds the episode lengths of every round."""
+
+    draw: Callable[[int], dict]
+    episode_steps: np.ndarray
+
+
+def episode_batches(env: ManipulationEnv, trials: str, task_ids: list[int], seed: int, batch_size: int,
+                    diverse: bool) -> EpisodeBatches:
+    """Round r holds the suite's trials interleaved over `task_ids` from position r * batch_size on (cycling:
+    "evaluation"), or the demonstration stream's trials r * batch_size onwards ("demonstration"); with
+    `diverse`, each also gets the style of its position in the stream of styles `seed`."""
+    suite = env.task.trials
+    order = interleaved_trials(np.asarray(suite["task"]), task_ids)
+
+    def layouts(r: int) -> dict:
+        if trials == "evaluation":
+            return {k: np.asarray(v)[order[(np.arange(batch_size) + r * batch_size) % len(order)]]
+                    for k, v in suite.items()}
+        return env.task.draw_demonstration_trials(batch_size, seed, tasks=tuple(task_ids), start=r * batch_size)
+
+    def draw(r: int) -> dict:
+        batch = layouts(r)
+        if diverse:
+            batch.update(experts.demonstration_styles(batch_size, seed, start=r * batch_size))
+        return batch
+
+    # A task's episode length is the suite's, whichever set its layout comes from.
+    lengths = np.asarray(suite["episode_steps"])[order]
+    return EpisodeBatches(draw=draw, episode_steps=lengths)

@@ -105,7 +105,8 @@ def make_source(config: Any, p: Plan) -> BatchSource:
 
             tasks = tuple(t for t in str(data.sim_tasks).split(",") if t)
             root, name = ensure_demos(str(data.dir), str(data.sim_suite), tasks, int(data.episodes),
-                                      int(data.sim_image_size), int(data.seed), int(data.sim_max_steps))
+                                      int(data.sim_image_size), int(data.seed), int(data.sim_max_steps),
+                                      data.sim_trials, data.sim_diverse)
             data = ml_collections.ConfigDict(data.to_dict())
             data.dir, data.datasets = root, f"{name}:1.0"
         # each process reads its own part of every dataset and yields its p.local_batch rows of the batch

@@ -11,6 +11,9 @@ basket (a floor and four walls). Trials, as in SimplerEnv: the source and the ta
 corners of a square of half edge 7.5 cm around (0.30, 0.0) (12 ordered pairs) times two source
 orientations (yaw 0 and 90 deg) = 24 per task. Episodes last 60 control steps (eggplant: 120) at 5 Hz.
 
+Demonstration trials (``demonstration_trials``) are drawn elsewhere: anywhere in that square plus a margin, any
+source yaw, never an evaluation trial, so what is learnt from them can be measured on the 96 above.
+
 Success (SimplerEnv's Bridge tasks, https://github.com/simpler-env/SimplerEnv): the source rests on (in) the target: its centre lies within the target's
 half extent + 3 mm in the target's frame; its bottom is 0..2 cm above the target's top (basket: 0..6 cm
 above its floor); it touches the target; and the carrot and the block touch nothing else but the target or
@@ -176,6 +179,90 @@ def trials() -> dict[str, np.ndarray]:
             "episode_steps": rows[:, 6].astype(np.int32)}
 
 
+# Demonstration trials (``demonstration_trials``): drawn anywhere in the square the evaluation grid spans plus a
+# margin, never one of the evaluation trials, with ids from DEMONSTRATION_ID_OFFSET on (the evaluation's are
+# 0..95), so the per-trial keys, folded from the trial id, never repeat an evaluation trial's.
+DEMONSTRATION_ID_OFFSET = 1_000_000
+# xy half extents (m) of what must not overlap, in the object's own frame (x: a source's long axis). A source's
+# short side is widened to FINGER_REACH, the open WidowX fingers' half span (3.7 cm) plus a pad: the expert
+# closes them across the long axis, so they straddle that side on the way down and must miss the target too
+# (the basket's walls and the yellow block stand 3-5 cm tall). Targets: the plate's rim disc, the basket's walls.
+FINGER_REACH = 0.045
+SOURCE_FOOTPRINT = ((0.067, FINGER_REACH), (0.05, FINGER_REACH), (0.015, FINGER_REACH), (0.054, FINGER_REACH))
+TARGET_FOOTPRINT = ((0.065, 0.065), (0.075, 0.075), (0.015, 0.015), (0.069, 0.079))
+# Minimum gap (m) between a source's and its target's footprints: with the footprints above, source and target
+# centres end up at least about 4 cm (the blocks) or 13 cm (the other tasks) apart; the evaluation's are 15 cm.
+MIN_CLEARANCE = 0.01
+# A draw within this of an evaluation trial (xy in m, yaw in rad) counts as that trial and is drawn again.
+SAME_TRIAL_XY, SAME_TRIAL_YAW = 1e-3, 1e-2
+
+
+def footprint_gap(source_xy, source_yaw, source_half, target_xy, target_yaw, target_half) -> float:
+    """A lower bound on the xy distance between two rectangles (centre, yaw, half extents): the largest gap
+    between their projections on the four edge normals (separating axis test; negative when they overlap)."""
+    def axes(yaw):
+        c, s = np.cos(yaw), np.sin(yaw)
+        return np.asarray([[c, s], [-s, c]])
+
+    a, b = axes(source_yaw), axes(target_yaw)
+    between = np.asarray(target_xy, np.float64) - np.asarray(source_xy, np.float64)
+    gaps = [abs(n @ between) - np.abs(a @ n) @ np.asarray(source_half) - np.abs(b @ n) @ np.asarray(target_half)
+            for n in (*a, *b)]
+    return float(max(gaps))
+
+
+def is_evaluation_trial(task, source_xy, source_yaw, target_xy, evaluation: dict) -> bool:
+    """Whether this layout is one of `evaluation`'s trials (within SAME_TRIAL_XY and SAME_TRIAL_YAW)."""
+    same = ((evaluation["task"] == task)
+            & np.all(np.abs(evaluation["source_xy"] - source_xy) <= SAME_TRIAL_XY, axis=-1)
+            & (np.abs(evaluation["source_yaw"] - source_yaw) <= SAME_TRIAL_YAW)
+            & np.all(np.abs(evaluation["target_xy"] - target_xy) <= SAME_TRIAL_XY, axis=-1))
+    return bool(same.any())
+
+
+def demonstration_trials(count: int, seed: int, margin: float = 0.03, tasks: tuple[int, ...] | None = None,
+                         start: int = 0) -> dict[str, np.ndarray]:
+    """`count` trials for demonstrations, in ``trials()``'s keys and dtypes, none of them an evaluation trial.
+
+    Trial ``start + i`` has task ``tasks[(start + i) % len(tasks)]`` (default: all the suite's tasks, in
+    order), source and target xy uniform in the square the evaluation corners span grown by `margin` (m) on
+    every side, the source's yaw uniform in [0, pi) (the target's stays 0, as in the evaluation), and its
+    suite's episode length. A draw whose footprints (``SOURCE_FOOTPRINT``, ``TARGET_FOOTPRINT``) come within
+    ``MIN_CLEARANCE`` of each other, or that equals an evaluation trial, is drawn again. Each trial comes from
+    its own generator seeded by (seed, index), so trial i is the same whatever `count` and `start` a call asks
+    for: consecutive calls extend one stream. Ids are ``DEMONSTRATION_ID_OFFSET + index``.
+    """
+    if count < 0 or start < 0:
+        raise ValueError(f"count={count} and start={start} must be >= 0.")
+    if margin < 0:
+        raise ValueError(f"margin={margin} must be >= 0.")
+    tasks = tuple(range(len(TASKS))) if tasks is None else tuple(int(t) for t in tasks)
+    if not tasks or any(not 0 <= t < len(TASKS) for t in tasks):
+        raise ValueError(f"tasks={tasks}; expected task ids in [0, {len(TASKS)}).")
+    evaluation = trials()
+    low = np.asarray(CENTER) - HALF_EDGE - margin
+    high = np.asarray(CENTER) + HALF_EDGE + margin
+    rows = []
+    for index in range(start, start + count):
+        rng = np.random.default_rng([seed, index])
+        task = tasks[index % len(tasks)]
+        while True:
+            source, target = rng.uniform(low, high), rng.uniform(low, high)
+            yaw = rng.uniform(0.0, math.pi)
+            source, target, yaw = source.astype(np.float32), target.astype(np.float32), np.float32(yaw)
+            if (footprint_gap(source, yaw, SOURCE_FOOTPRINT[task], target, 0.0, TARGET_FOOTPRINT[task])
+                    >= MIN_CLEARANCE and not is_evaluation_trial(task, source, yaw, target, evaluation)):
+                break
+        rows.append((index, task, source, yaw, target))
+    n = len(rows)
+    task = np.asarray([r[1] for r in rows], np.int32)
+    return {"trial_id": np.asarray([DEMONSTRATION_ID_OFFSET + r[0] for r in rows], np.int32), "task": task,
+            "source_xy": np.asarray([r[2] for r in rows], np.float32).reshape(n, 2),
+            "source_yaw": np.asarray([r[3] for r in rows], np.float32),
+            "target_xy": np.asarray([r[4] for r in rows], np.float32).reshape(n, 2),
+            "target_yaw": np.zeros(n, np.float32), "episode_steps": np.asarray(EPISODE_STEPS, np.int32)[task]}
+
+
 def _yaw_quat(yaw):
     return jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
 
@@ -258,4 +345,5 @@ def make_task():
                 place=lambda q, mp, mq, trial: place(layout, q, mp, mq, trial),
                 evaluate=lambda d, trial: evaluate(layout, d, trial),
                 privileged=lambda d, trial: privileged(layout, d, trial),
-                workspace=((0.1, -0.3, 0.0), (0.5, 0.3, 0.3)), base_qpos=qpos, base_mocap=(mocap_pos, mocap_quat))
+                workspace=((0.1, -0.3, 0.0), (0.5, 0.3, 0.3)), base_qpos=qpos, base_mocap=(mocap_pos, mocap_quat),
+                demonstration_trials=demonstration_trials)
