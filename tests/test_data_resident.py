@@ -2,8 +2,10 @@
 episodes, the augmentation ops against TensorFlow and OpenCV, batches as a pure function of (seed, step), the
 .npz cache and its errors, and data.sim_reader in the training loop."""
 
+import subprocess
 import sys
 import types
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +17,7 @@ from cronus_jax.data.synthetic import canonical_episodes
 from cronus_jax.model.config import ConfigError
 from cronus_jax.text import ByteTokenizer
 
+ROOT = Path(__file__).resolve().parents[1]
 NAME = "sim_widowx_bridge"
 STD = oxe.standardization(NAME)
 M, K, S = 3, 4, 28
@@ -99,6 +102,27 @@ def test_the_resident_windows_and_statistics_equal_the_rlds_pipelines(written, t
             np.testing.assert_array_equal(x, y)
     padded = np.asarray(w.action_pad_mask).sum(1)
     assert padded.min() == 1 and np.asarray(w.observation_pad_mask).sum(1).min() == 1  # both ends are exercised
+
+
+@pytest.mark.parametrize("suite", ["google_pick_coke_can", "libero_spatial"])
+def test_the_other_layouts_standardise_as_their_written_datasets(suite, tmp_path):
+    """The RT-1 (fractal) and LIBERO layouts: the statistics the RLDS reader computes beside the written dataset
+    (writer.write_statistics) are those of the arrays, so every field reaches the standardisation as written."""
+    import json
+
+    from cronus_jax.data import rlds, writer
+
+    layout, name = oxe.layout_for_suite(suite), oxe.generated_dataset_name(suite)
+    episodes = [next(canonical_episodes(layout, 1, n, 16, seed=n)) for n in (3, 5)]
+    path = writer.write_dataset(episodes, layout, tmp_path, name=name)
+    written = json.loads((path / rlds.STATISTICS_FILE).read_text())
+    mine = resident.statistics(resident.from_episodes(episodes, oxe.standardization(name), 16),
+                               oxe.standardization(name))
+    assert mine["num_transitions"] == written["num_transitions"] == 8
+    for group in ("action", "proprio"):
+        for key in ("q01", "q99", "min", "max"):
+            assert mine[group][key] == written[group][key], (group, key)
+    assert mine["action"]["mask"] == written["action"]["mask"]
 
 
 def test_frames_of_another_size_are_resized_as_the_pipeline_resizes_them():
@@ -288,3 +312,10 @@ def test_sim_reader_arrays_generates_once_then_reads_the_cache(tmp_path, monkeyp
     assert resident.resolve_sim_reader("auto") == "rlds"  # TensorFlow imports on this machine
     monkeypatch.setattr(resident, "tensorflow_imports", lambda: False)
     assert resident.resolve_sim_reader("auto") == "arrays"
+
+
+def test_the_resident_path_needs_no_tensorflow():
+    code = "import sys, cronus_jax.data.resident; print('tensorflow' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"

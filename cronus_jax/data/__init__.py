@@ -1,9 +1,11 @@
 """Data sources: the RLDS pipeline and an in-memory synthetic source.
 
 Layout (one module per job): `writer.py` writes episodes as RLDS, `rlds.py` opens and checks a dataset,
-`oxe.py` maps each dataset to the canonical form, `pipeline.py` turns trajectories into batches, `stats.py`
-holds the normalisation statistics, `generate.py` writes simulator demonstrations. TensorFlow is imported only
-by `tf_runtime.py` (hence only by `writer`, `rlds` and `pipeline`); this file and `oxe.py` stay free of it.
+`oxe.py` maps each dataset to the canonical form, `pipeline.py` turns trajectories into batches (its
+TensorFlow-free half, windowing and model batches, is `windowing.py`), `resident.py` makes the same batches from
+arrays on the accelerator, `stats.py` holds the normalisation statistics, `generate.py` writes simulator
+demonstrations. TensorFlow is imported only by `tf_runtime.py` (hence only by `writer`, `rlds` and `pipeline`);
+this file, `oxe.py`, `windowing.py` and `resident.py` stay free of it.
 """
 
 from cronus_jax.model.config import ConfigError

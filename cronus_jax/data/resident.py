@@ -18,7 +18,8 @@ front, so an augmented crop resamples the resized frame instead of the source fr
 agree, which is the default: the simulator renders at the model's size).
 
 Sampling: the batch of step s draws its global rows uniformly over all steps of all episodes (what the RLDS
-path's transitions weighting gives one dataset) and its augmentation keys from (seed, s) alone, so batches do not
+path's transitions weighting gives one dataset, though with replacement: no epochs, no shuffle buffer) and its
+augmentation keys from (seed, s) alone, so batches do not
 depend on what was drawn before: a resumed run gets exactly the uninterrupted run's batches. Each process keeps
 its own rows of the global batch, so the batches do not depend on the process count either.
 """
@@ -223,7 +224,8 @@ def window_normalizer(statistics_: Mapping[str, Any], standardization: oxe.Stand
 
 
 def normalize(x: jax.Array, n: WindowNormalizer) -> jax.Array:
-    """windowing.normalize in JAX, op for op in float32, so the two agree bit for bit (tested on CPU)."""
+    """windowing.normalize in JAX, op for op in float32: bit for bit the same on CPU (tested); a GPU's float32
+    division may round the last bit otherwise (an H100 differed by at most 1.2e-7)."""
     x = x.astype(jnp.float32)
     numerator = jnp.float32(2.0) * (x - n.q01)
     # XLA turns a division by a broadcast vector into a product with its reciprocal, one rounding more than
@@ -535,7 +537,7 @@ def tensorflow_imports() -> bool:
     """Whether TensorFlow (and tensorflow_datasets) import here, as the RLDS path needs them."""
     try:
         import cronus_jax.data.tf_runtime  # noqa: F401
-    except ImportError:
+    except Exception:  # not installed, or installed but broken (a protobuf or CUDA mismatch): either way, no tf.data
         return False
     return True
 
@@ -561,8 +563,19 @@ def arrays_path(base: Path, key: str, standardization: oxe.Standardization, imag
     return base / f"{key}.{standardization.name}-r{standardization.revision}-{image_size}px.npz"
 
 
+def demo_key(suite: str, tasks: tuple[str, ...], episodes: int, sim_image_size: int, seed: int, max_steps: int,
+             trials: str = "evaluation", diverse: bool = False) -> str:
+    """demos.cache_key's name for these demonstrations (the non-default trial set and diverse experts appended
+    as it appends them), so the arrays and the RLDS copy of one set share a name."""
+    from cronus_jax.data import demos
+
+    return (demos.cache_key(suite, tasks, episodes, sim_image_size, seed, max_steps)
+            + ("" if trials == "evaluation" else f"-{trials}") + ("-diverse" if diverse else ""))
+
+
 def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: int, sim_image_size: int,
-                       image_size: int, seed: int = 0, max_steps: int = 0) -> tuple[EpisodeArrays, str, Path]:
+                       image_size: int, seed: int = 0, max_steps: int = 0, trials: str = "evaluation",
+                       diverse: bool = False) -> tuple[EpisodeArrays, str, Path]:
     """-> (arrays, dataset name, cache file) of the suite's expert demonstrations, generated in this process with
     cronus_jax.sim.rollout.expert_episodes (the arguments demos.ensure_demos has generate pass) the first time,
     then read from the cache."""
@@ -572,10 +585,12 @@ def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: 
         raise ConfigError(f"data.episodes={episodes} must be >= 1 for data.source='sim'.")
     if sim_image_size < 16:
         raise ConfigError(f"data.sim_image_size={sim_image_size} must be >= 16.")
+    if not isinstance(diverse, bool):
+        raise ConfigError(f"data.sim_diverse={diverse!r}; expected True or False.")
     name = oxe.generated_dataset_name(suite)  # checks the suite before anything is simulated
     std = oxe.standardization(name)
     base = Path(os.path.expanduser(root or demos.DEFAULT_ROOT))
-    path = arrays_path(base, demos.cache_key(suite, tasks, episodes, sim_image_size, seed, max_steps), std,
+    path = arrays_path(base, demo_key(suite, tasks, episodes, sim_image_size, seed, max_steps, trials, diverse), std,
                        image_size)
     if path.is_file():
         return load_arrays(path), name, path
@@ -583,13 +598,18 @@ def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: 
     options: dict[str, Any] = {"tasks": tuple(tasks)} if tasks else {}
     if max_steps:
         options["max_steps"] = int(max_steps)
+    if trials != "evaluation":  # passed only when asked for, as generate passes them
+        options["trials"] = trials
+    if diverse:
+        options["diverse"] = True
     print(f"generating {episodes} expert demonstrations of {suite} at {sim_image_size} px (once; cached in "
           f"{path})", file=sys.stderr, flush=True)
     try:
         arrays = from_episodes(rollouts(suite, episodes, seed, sim_image_size, batch_size=demos._batch_size(episodes),
                                         **options), std, image_size)
-    except ValueError as e:  # an unknown suite or task
-        raise ConfigError(f"data.sim_suite={suite!r} / data.sim_tasks={','.join(tasks)!r}: {e}") from None
+    except ValueError as e:  # an unknown suite, task or trial set
+        raise ConfigError(f"data.sim_suite={suite!r} / data.sim_tasks={','.join(tasks)!r} / "
+                          f"data.sim_trials={trials!r}: {e}") from None
     save_arrays(path, arrays)
     return arrays, name, path
 
@@ -601,7 +621,8 @@ def source_from_config(data: Any, stage: str, model_config: Any, process_index: 
     tasks = tuple(t for t in str(data.sim_tasks).split(",") if t)
     arrays, name, _ = ensure_demo_arrays(str(data.dir), str(data.sim_suite), tasks, int(data.episodes),
                                          int(data.sim_image_size), int(model_config.image_size), int(data.seed),
-                                         int(data.sim_max_steps))
+                                         int(data.sim_max_steps), str(data.get("sim_trials", "evaluation")),
+                                         data.get("sim_diverse", False))
     single_frame = stage == "pretrain"
     prompts, tok_spec, fmt = prompt_encoder(str(data.tokenizer), str(data.prompt_format), model_config,
                                             int(data.prompt_length))
