@@ -274,8 +274,9 @@ def test_saved_arrays_load_back_and_a_bad_file_is_one_sentence_naming_it(written
 
 
 def _fake_rollout(calls):
-    def expert_episodes(suite, episodes, seed, image_size, batch_size=16, tasks=None, max_steps=None):
-        calls.append((suite, episodes, seed, image_size, tasks, max_steps))
+    def expert_episodes(suite, episodes, seed, image_size, batch_size=16, tasks=None, max_steps=None,
+                        trials="evaluation", diverse=False):
+        calls.append((suite, episodes, seed, image_size, tasks, max_steps, trials, diverse))
         for episode in canonical_episodes("bridge", episodes, 5, image_size, seed):
             yield dict(episode, images={"3rd_view": episode["images"]["image_0"]}, trial_id=0, success=True)
 
@@ -296,7 +297,7 @@ def test_sim_reader_arrays_generates_once_then_reads_the_cache(tmp_path, monkeyp
     p = loop.plan(config)
     source = loop.make_source(config, p)
     assert isinstance(source, resident.ResidentSource)
-    assert calls == [("widowx_bridge", 2, 0, 32, ("carrot_on_plate",), 30)]
+    assert calls == [("widowx_bridge", 2, 0, 32, ("carrot_on_plate",), 30, "evaluation", False)]
     key = demos.cache_key("widowx_bridge", ("carrot_on_plate",), 2, 32, 0, 30)
     assert [f.name for f in tmp_path.iterdir()] == [f"{key}.bridge-r1-{S}px.npz"]
     batch = source.batch(0, 2)
@@ -306,6 +307,13 @@ def test_sim_reader_arrays_generates_once_then_reads_the_cache(tmp_path, monkeyp
     assert len(calls) == 1  # read from the cache
     for x, y in zip(batch, again.batch(0, 2)):
         np.testing.assert_array_equal(x, y)
+    config.data.update(sim_trials="demonstration", sim_diverse=True)  # another set, under another name
+    loop.make_source(config, p)
+    assert calls[-1][-2:] == ("demonstration", True) and len(calls) == 2
+    assert (tmp_path / f"{key}-demonstration-diverse.bridge-r1-{S}px.npz").is_file()
+    config.data.sim_trials = "all"
+    with pytest.raises(ConfigError, match="data.sim_trials='all'; expected one of evaluation, demonstration"):
+        loop.make_source(config, p)
     config.data.sim_reader = "tfdata"
     with pytest.raises(ConfigError, match=r"data.sim_reader='tfdata'; expected one of \('auto', 'rlds', 'arrays'\)"):
         loop.make_source(config, p)

@@ -563,16 +563,6 @@ def arrays_path(base: Path, key: str, standardization: oxe.Standardization, imag
     return base / f"{key}.{standardization.name}-r{standardization.revision}-{image_size}px.npz"
 
 
-def demo_key(suite: str, tasks: tuple[str, ...], episodes: int, sim_image_size: int, seed: int, max_steps: int,
-             trials: str = "evaluation", diverse: bool = False) -> str:
-    """demos.cache_key's name for these demonstrations (the non-default trial set and diverse experts appended
-    as it appends them), so the arrays and the RLDS copy of one set share a name."""
-    from cronus_jax.data import demos
-
-    return (demos.cache_key(suite, tasks, episodes, sim_image_size, seed, max_steps)
-            + ("" if trials == "evaluation" else f"-{trials}") + ("-diverse" if diverse else ""))
-
-
 def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: int, sim_image_size: int,
                        image_size: int, seed: int = 0, max_steps: int = 0, trials: str = "evaluation",
                        diverse: bool = False) -> tuple[EpisodeArrays, str, Path]:
@@ -585,13 +575,15 @@ def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: 
         raise ConfigError(f"data.episodes={episodes} must be >= 1 for data.source='sim'.")
     if sim_image_size < 16:
         raise ConfigError(f"data.sim_image_size={sim_image_size} must be >= 16.")
+    if trials not in generate.TRIAL_SETS:
+        raise ConfigError(f"data.sim_trials={trials!r}; expected one of {', '.join(generate.TRIAL_SETS)}.")
     if not isinstance(diverse, bool):
         raise ConfigError(f"data.sim_diverse={diverse!r}; expected True or False.")
     name = oxe.generated_dataset_name(suite)  # checks the suite before anything is simulated
     std = oxe.standardization(name)
     base = Path(os.path.expanduser(root or demos.DEFAULT_ROOT))
-    path = arrays_path(base, demo_key(suite, tasks, episodes, sim_image_size, seed, max_steps, trials, diverse), std,
-                       image_size)
+    key = demos.cache_key(suite, tasks, episodes, sim_image_size, seed, max_steps, trials, diverse)
+    path = arrays_path(base, key, std, image_size)  # beside the RLDS copy of the same set, base/<key>/
     if path.is_file():
         return load_arrays(path), name, path
     rollouts = generate.expert_episodes_function(suite)
@@ -607,9 +599,8 @@ def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: 
     try:
         arrays = from_episodes(rollouts(suite, episodes, seed, sim_image_size, batch_size=demos._batch_size(episodes),
                                         **options), std, image_size)
-    except ValueError as e:  # an unknown suite, task or trial set
-        raise ConfigError(f"data.sim_suite={suite!r} / data.sim_tasks={','.join(tasks)!r} / "
-                          f"data.sim_trials={trials!r}: {e}") from None
+    except ValueError as e:  # an unknown suite or task
+        raise ConfigError(f"data.sim_suite={suite!r} / data.sim_tasks={','.join(tasks)!r}: {e}") from None
     save_arrays(path, arrays)
     return arrays, name, path
 
@@ -621,8 +612,7 @@ def source_from_config(data: Any, stage: str, model_config: Any, process_index: 
     tasks = tuple(t for t in str(data.sim_tasks).split(",") if t)
     arrays, name, _ = ensure_demo_arrays(str(data.dir), str(data.sim_suite), tasks, int(data.episodes),
                                          int(data.sim_image_size), int(model_config.image_size), int(data.seed),
-                                         int(data.sim_max_steps), str(data.get("sim_trials", "evaluation")),
-                                         data.get("sim_diverse", False))
+                                         int(data.sim_max_steps), str(data.sim_trials), data.sim_diverse)
     single_frame = stage == "pretrain"
     prompts, tok_spec, fmt = prompt_encoder(str(data.tokenizer), str(data.prompt_format), model_config,
                                             int(data.prompt_length))
