@@ -152,6 +152,7 @@ class InferenceSettings:
     alpha: float = 0.1
     chunk_steps: int = 8
     crop_area: float = 1.0  # centre crop keeping this fraction of the frame (LIBERO evaluation: 0.9)
+    clip_denoised: bool = False  # clip each DDIM step's predicted clean chunk to [-1, 1] (the release does not)
 
     def check(self, chunk_length: int) -> "InferenceSettings":
         if self.execution not in EXECUTIONS:
@@ -168,7 +169,8 @@ class InferenceSettings:
 
     def sample_kwargs(self, config: CronusConfig) -> dict[str, Any]:
         return dict(sample_steps=self.sample_steps, guidance_scale=self.guidance_scale,
-                    guided_steps=cronus.release_guided_steps(config) if self.release_guidance else None)
+                    guided_steps=cronus.release_guided_steps(config) if self.release_guidance else None,
+                    clip_denoised=self.clip_denoised)
 
 
 class ActState(NamedTuple):

@@ -634,3 +634,53 @@ def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     with pytest.raises(ValueError, match=expected):
         jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
                                                   jax.random.key(0)))
+
+
+def _decoder_params(model, params):
+    return {"params": {k: params["params"][k] for k in ("modulator", "dit", "uncondition")}}
+
+
+def test_the_condition_tokens_carry_the_feature_at_tiny_width(model, params):
+    """At init, two feature chunks of unit scale give condition tokens that differ by at least the positional
+    embedding's scale: with N(0, 0.02) modulator weights they differed by 25x less at width 64, and a trained
+    decoder ignored its condition (the observation never reached the loss)."""
+    c = model.config
+    past = jax.random.normal(jax.random.key(10), (1, c.num_past_frames, c.llm.width))
+    current = jax.random.normal(jax.random.key(11), (2, 1, 1, c.llm.width))  # two current frames' features
+    tokens = [model.apply(params, jnp.concatenate([past, x], axis=1), jnp.zeros((1,), bool),
+                          method=cronus.CronusVLA.condition_tokens)[:, c.num_past_frames:] for x in current]
+    pos = params["params"]["modulator"]["pos_embed"]
+    spread = float(jnp.sqrt(jnp.mean(jnp.square(tokens[0] - tokens[1]))))  # what the current frame changes
+    assert spread > float(jnp.sqrt(jnp.mean(jnp.square(pos))))
+
+
+def test_a_briefly_trained_decoder_acts_on_its_condition(model, params):
+    """Two conditions, each paired with its own action chunk (+0.6 and -0.6 everywhere): after 400 Adam steps on
+    the diffusion loss alone, DDIM-10 samples (averaged over noises: an undertrained eps is amplified at the
+    sampler's first steps) lie apart in the direction of their chunks."""
+    import optax
+
+    c = model.config
+    k, a = c.decoder.chunk_length, c.decoder.action_dim
+    chunks = jax.random.normal(jax.random.key(12), (2, c.num_frames, c.llm.width))
+    targets = jnp.stack([jnp.full((k, a), 0.6), jnp.full((k, a), -0.6)])
+    decoder = _decoder_params(model, cronus.run_once(lambda r: cronus.init_params(model, r), jax.random.key(13)))
+    tx = optax.adam(3e-3)
+
+    def loss(p, rng):
+        full = {"params": {**params["params"], **p["params"]}}
+        return cronus.diffusion_loss(model, full, jnp.repeat(chunks, 8, 0), jnp.repeat(targets, 8, 0), rng)
+
+    @jax.jit
+    def step(p, opt, rng):
+        g = jax.grad(loss)(p, rng)
+        u, opt = tx.update(g, opt)
+        return optax.apply_updates(p, u), opt
+
+    opt = tx.init(decoder)
+    for i in range(400):
+        decoder, opt = step(decoder, opt, jax.random.key(100 + i))
+    full = {"params": {**params["params"], **decoder["params"]}}
+    sample = jax.jit(lambda x, r: cronus.sample_actions(model, full, x, r, guidance_scale=1.0, clip_denoised=False))
+    out = np.stack([np.asarray(sample(chunks, jax.random.key(200 + i))) for i in range(8)]).mean(0)
+    assert out[0].mean() - out[1].mean() > 0.15  # the samples' spread over noises is large this early

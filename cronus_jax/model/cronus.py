@@ -306,7 +306,7 @@ def pretrain_loss(model: CronusVLA, params: Params, batch: PretrainBatch
 
 def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, rng: jax.Array, *,
                    sample_steps: int | None = None, guidance_scale: float | None = None,
-                   guided_steps: int | None = None, unroll: bool = False) -> jax.Array:
+                   guided_steps: int | None = None, unroll: bool = False, clip_denoised: bool = False) -> jax.Array:
     """DDIM with classifier-free guidance: feature chunk (B, M, D) -> normalised actions (B, K, A).
 
     `rng`: one key per row of the chunk (then a row's sample depends on its own key, never on its batch or its
@@ -316,7 +316,8 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
     chunk unless `guided_steps` is set: then only the first `guided_steps` actions of the chunk are guided
     and the rest use the conditional prediction alone. The release does that with
     `guided_steps = action_dim`, because its DiT splits its output on the chunk axis where it meant the
-    channel axis (`release_guided_steps`). `unroll`: see `diffusion.ddim_sample`.
+    channel axis (`release_guided_steps`). `unroll`: see `diffusion.ddim_sample`. `clip_denoised`: each step's
+    predicted clean chunk is clipped to the normalised action range [-1, 1] (the release does not clip).
     """
     c = model.config
     steps = c.diffusion.sample_steps if sample_steps is None else sample_steps
@@ -338,7 +339,8 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
 
     keys = jax.vmap(jax.random.split)(diffusion.row_keys(rng, b))  # (B, 2) keys: initial noise, eta noise
     noise = diffusion.normal_rows(keys[:, 0], (c.decoder.chunk_length, c.decoder.action_dim))
-    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, keys[:, 1], unroll)
+    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, keys[:, 1], unroll,
+                                 1.0 if clip_denoised else None)
 
 
 def release_guided_steps(config: CronusConfig) -> int:

@@ -84,9 +84,13 @@ def _acp_prev(schedule: Schedule, i: jax.Array) -> jax.Array:
 
 
 def ddim_step(schedule: Schedule, x: jax.Array, i: jax.Array, eps: jax.Array, eta: float = 0.0,
-              noise: jax.Array | None = None) -> jax.Array:
-    """x at schedule step i -> step i - 1 (step -1 is the clean sample); `noise` is used when eta > 0."""
+              noise: jax.Array | None = None, clip: float | None = None) -> jax.Array:
+    """x at schedule step i -> step i - 1 (step -1 is the clean sample); `noise` is used when eta > 0. `clip`:
+    the predicted clean sample is clipped to [-clip, clip] (diffusers' `clip_sample`), which bounds what an
+    imprecise eps becomes at the noisiest steps, where x0 = (x - sqrt(1 - acp) eps) / sqrt(acp) amplifies it."""
     x0 = predict_x0(schedule, x, jnp.full((x.shape[0],), i, jnp.int32), eps)
+    if clip is not None:
+        x0 = jnp.clip(x0, -clip, clip)
     acp, acp_prev = schedule.alphas_cumprod[i], _acp_prev(schedule, i)
     sigma = eta * jnp.sqrt((1 - acp_prev) / (1 - acp)) * jnp.sqrt(1 - acp / acp_prev)
     out = jnp.sqrt(acp_prev) * x0 + jnp.sqrt(1 - acp_prev - sigma**2) * eps
@@ -142,13 +146,13 @@ def _sample(step, eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, rng: jax.
 
 
 def ddim_sample(eps_fn: EpsFn, schedule: Schedule, noise: jax.Array, eta: float = 0.0,
-                rng: jax.Array | None = None, unroll: bool = False) -> jax.Array:
-    """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`). No clipping.
-    `unroll` writes the steps out as straight-line code instead of a while loop (same values; on the GPU a
-    loop-free program can be captured whole as one CUDA graph)."""
+                rng: jax.Array | None = None, unroll: bool = False, clip: float | None = None) -> jax.Array:
+    """DDIM from x_T = noise down through every step of `schedule` (build it with `sample_steps`); no clipping
+    unless `clip` (see `ddim_step`). `unroll` writes the steps out as straight-line code instead of a while loop
+    (same values; on the GPU a loop-free program can be captured whole as one CUDA graph)."""
     if eta > 0 and rng is None:
         raise ValueError("ddim_sample with eta > 0 needs an rng key.")
-    step = lambda s, x, i, eps, fresh: ddim_step(s, x, i, eps, eta, fresh if eta > 0 else None)  # noqa: E731
+    step = lambda s, x, i, eps, fresh: ddim_step(s, x, i, eps, eta, fresh if eta > 0 else None, clip)  # noqa: E731
     return _sample(step, eps_fn, schedule, noise, jax.random.key(0) if rng is None else rng, unroll)
 
 

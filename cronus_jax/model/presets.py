@@ -1,4 +1,4 @@
-"""Named model sizes: `tiny` (CPU, seconds), and the paper's two published variants.
+"""Named model sizes: `tiny` (CPU, seconds), `small` (one GPU, minutes), and the paper's two published variants.
 
 Returned as plain dicts so that `configs/*.py` can wrap them in a ConfigDict and the command line can
 override any field (`--config.model.llm.depth=4`). `CronusConfig.from_dict` validates them.
@@ -28,6 +28,22 @@ _PRESETS: dict[str, dict[str, Any]] = {
         llm=dict(vocab_size=528, width=64, depth=2, heads=4, kv_heads=2, mlp_dim=128, rope_theta=10_000.0,
                  norm_eps=1e-6, qkv_bias=True, tie_embeddings=True, family="qwen2"),
         decoder=dict(width=64, depth=2, heads=4, chunk_length=16, num_div_chunks=6),
+        diffusion=dict(),
+        num_past_frames=3,
+    ),
+    # Between tiny and the paper's 0.5B: the same parts and layout (two ViTs at 224 px, the fused projector, a
+    # causal LM, the modulator, a cross-attention DiT), trained from scratch in minutes on one GPU. LayerScale
+    # starts at 1, not DINOv2's 1e-5: from scratch, 1e-5 scales its blocks' gradients by 1e-5 too, and the
+    # encoder stays a patch embedding for thousands of steps.
+    "small": dict(
+        siglip=dict(width=192, depth=6, heads=3, mlp_dim=768, gelu_approximate=True, attention_pool=True,
+                    pixel_mean=HALF_MEAN, pixel_std=HALF_STD),
+        dino=dict(width=192, depth=6, heads=3, mlp_dim=768, class_token=True, num_registers=4,
+                  layer_scale=1.0, pixel_mean=IMAGENET_MEAN, pixel_std=IMAGENET_STD),
+        projector="fused-gelu-mlp",
+        llm=dict(vocab_size=528, width=384, depth=4, heads=6, kv_heads=2, mlp_dim=1024, rope_theta=10_000.0,
+                 norm_eps=1e-6, qkv_bias=True, tie_embeddings=True, family="qwen2"),
+        decoder=dict(width=256, depth=6, heads=4, chunk_length=16, num_div_chunks=6),
         diffusion=dict(),
         num_past_frames=3,
     ),
