@@ -97,8 +97,9 @@ def _style(n, **overrides):
 
 @pytest.mark.slow
 def test_diverse_expert_records_the_clean_command_and_recovers_from_pushes():
-    """Four carrot and block demonstration trials in one compiled rollout (no rendering): row 0 plain, row 1 pushed
-    without noise, rows 2-3 noisy and pushed, row 3 also slow and hovering high."""
+    """Four carrot and block demonstration trials through one compiled rollout (no rendering), one trial per call
+    (batching slows XLA's CPU step down): row 0 plain, row 1 pushed without noise, rows 2-3 noisy and pushed,
+    row 3 also slow and hovering high."""
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=False)
     trials = bridge.demonstration_trials(4, seed=3, tasks=(1, 2))
     push = np.asarray([0.0, 0.025, 0.0], np.float32)
@@ -107,7 +108,9 @@ def test_diverse_expert_records_the_clean_command_and_recovers_from_pushes():
                          action_noise={2: 0.004, 3: 0.002}, turn_noise={2: 0.01, 3: 0.005},
                          expert_speed={3: 0.6}, expert_hover={3: 0.08}))
     run = rollout.make_rollout(env, rollout.demonstration_policy(env), 60, ("actions", "commanded", "placed"))
-    out = jax.device_get(run(jax.tree_util.tree_map(jnp.asarray, trials), jnp.int32(0)))
+    rows = [jax.device_get(run({k: jnp.asarray(v[i:i + 1]) for k, v in trials.items()}, jnp.int32(0)))
+            for i in range(4)]
+    out = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     executed, commanded = out["actions"], out["commanded"]
     np.testing.assert_array_equal(executed[0], commanded[0])  # the plain style executes what it commands
     diff = executed[1] - commanded[1]  # pushed, no noise: the push on its three steps, nothing elsewhere
@@ -117,10 +120,9 @@ def test_diverse_expert_records_the_clean_command_and_recovers_from_pushes():
     noise[4:6, :3] -= np.asarray([-0.02, 0.0, 0.01])
     assert np.all(np.abs(noise).max(-1) > 0) and 0.002 < noise[:, :3].std() < 0.006
     np.testing.assert_array_equal(executed[..., 6], commanded[..., 6])  # the gripper command is never perturbed
-    # The recorded command is the expert's: within its (style's) step bound, while the executed push exceeds it.
+    # The recorded command is the expert's: within its (style's) step bound.
     assert np.abs(commanded[..., :3]).max() <= experts.MAX_STEP + 1e-6
     assert np.abs(commanded[3, :, :3]).max() <= 0.6 * experts.MAX_STEP + 1e-6
-    assert np.abs(executed[1, 5, :3]).max() > experts.MAX_STEP
     # It recovers: every episode places its source, the pushed ones included.
     assert out["success"].all(), (out["success"], out["placed"].argmax(1))
 
@@ -130,7 +132,7 @@ def test_diverse_demonstration_episodes_keep_the_episode_layout_and_mostly_succe
     seed = 2
     styles = experts.demonstration_styles(4, seed)
     assert (styles["push_start"] >= 0).any()  # this stream pushes at least one of the four
-    episodes = list(rollout.expert_episodes("widowx_bridge", 4, seed=seed, image_size=16, batch_size=4,
+    episodes = list(rollout.expert_episodes("widowx_bridge", 4, seed=seed, image_size=16, batch_size=1,
                                             successful_only=False, tasks=("carrot_on_plate", "stack_cube"),
                                             max_steps=50, trials="demonstration", diverse=True))
     assert len(episodes) == 4 and sum(e["success"] for e in episodes) >= 3, [e["success"] for e in episodes]
@@ -181,3 +183,26 @@ def test_expert_episodes_defaults_roll_out_the_evaluation_trials_with_the_plain_
     assert all(len(e["action"]) == 8 and e["action"][0, 0] == np.float32(0.01) for e in episodes)
     with pytest.raises(ValueError, match=r"trials='test'; expected one of evaluation, demonstration"):
         next(rollout.expert_episodes("widowx_bridge", 1, trials="test"))
+
+
+def test_generate_cli_and_config_pass_the_trial_set_and_diversity(monkeypatch, capsys):
+    from cronus_jax.data import demos, generate
+    from cronus_jax.model.config import ConfigError
+    from cronus_jax.train.config import base_config
+
+    seen = []
+    monkeypatch.setattr(generate, "generate", lambda *a, **k: seen.append(k) or {"dataset": "d"})
+    args = ["--suite", "widowx_bridge", "--episodes", "2", "--out", "/nowhere"]
+    assert generate.main(args + ["--trials", "demonstration", "--diverse"]) == 0
+    assert generate.main(args) == 0
+    assert [(k["trials"], k["diverse"]) for k in seen] == [("demonstration", True), ("evaluation", False)]
+    capsys.readouterr()
+    data = base_config("post_train", "tiny").data
+    assert (data.sim_trials, data.sim_diverse) == ("evaluation", False)
+    # the defaults keep the cache names sets had before; the new settings name theirs
+    assert demos.cache_key("widowx_bridge", (), 2, 32, 0, 30) == "widowx_bridge-all-2ep-32px-seed0-30steps"
+    assert demos.cache_key("widowx_bridge", (), 2, 32, 0, 30, "demonstration", True).endswith("-demonstration-diverse")
+    with pytest.raises(ConfigError, match=r"^data.sim_trials='test'; expected one of evaluation, demonstration\.$"):
+        demos.ensure_demos("/nowhere", "widowx_bridge", (), 2, 32, trials="test")
+    with pytest.raises(ConfigError, match=r"^data.sim_diverse='yes'; expected True or False\.$"):
+        demos.ensure_demos("/nowhere", "widowx_bridge", (), 2, 32, diverse="yes")

@@ -1,8 +1,10 @@
 """Write scripted-expert demonstrations of a simulator suite as an RLDS dataset.
 
-    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/ [--trials demonstration --diverse]
+    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/
+    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/ --trials demonstration --diverse
 
-writes `data/sim_widowx_bridge/1.0.0/` in the bridge_dataset layout (google_* suites: fractal layout, libero_*
+write `data/sim_widowx_bridge/1.0.0/` (the second from layouts apart from the evaluation trials, in varied
+demonstrator styles) in the bridge_dataset layout (google_* suites: fractal layout, libero_*
 suites: LIBERO layout), with `dataset_statistics.json`, ready for
 `train.py --config.data.source=rlds --config.data.dir=data --config.data.datasets=sim_widowx_bridge:1.0`.
 

@@ -285,7 +285,8 @@ def expert_episodes(suite: str, episodes: int, seed: int = 0, image_size: int = 
     none of which is an evaluation trial. `diverse` gives every episode a demonstrator style
     (``experts.demonstration_styles`` of stream `seed`: speed, hover height, a shaky hand, in some episodes a
     push the expert recovers from) through ``demonstration_policy``; the episode's action is then the clean
-    command at each visited state, not the executed one.
+    command at each visited state, not the executed one. (The bridge layout's reader, as OpenVLA's, relabels
+    the motion as the difference of consecutive reached states, which carries the executed noise and pushes.)
     """
     from cronus_jax.sim.tasks import make_task
 
