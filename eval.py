@@ -25,6 +25,7 @@ import numpy as np
 from absl import flags
 
 from cronus_jax.cli import run
+from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs
 from cronus_jax.model.config import DIT_KERNELS, ConfigError
 
 POLICIES = ("expert", "random")
@@ -63,36 +64,6 @@ flags.DEFINE_enum("graphs", "serial", ["serial", "concurrent"],
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
 FLAGS = flags.FLAGS
-
-
-def select_trials(task_ids: np.ndarray, per_task: int) -> np.ndarray:
-    """The first `per_task` trials of every task (all when 0), in suite order."""
-    if per_task < 0:
-        raise ConfigError(f"--trials_per_task={per_task} must be >= 0.")
-    ids = np.arange(len(task_ids))
-    if per_task == 0:
-        return ids
-    return np.concatenate([ids[task_ids == t][:per_task] for t in np.unique(task_ids)])
-
-
-def plan_runs(env: Any, settings: list, per_task: int, tasks: list[str] | None = None) -> list[dict]:
-    """One run per (setting, task, episode): the env trial it replays and its benchmark identity. The
-    episode index counts a task's trials in suite order, so a trial id names the same scene everywhere."""
-    names = env.task.task_names
-    unknown = sorted(set(tasks or ()) - set(names))
-    if unknown:
-        raise ConfigError(f"--tasks: {', '.join(unknown)} not in the suite; expected some of {', '.join(names)}.")
-    task_ids = np.asarray(env.task.trials["task"])
-    env_ids = select_trials(task_ids, per_task)
-    runs = []
-    for setting in settings:
-        for t, name in enumerate(names):
-            if tasks and name not in tasks:
-                continue
-            of_task = [i for i in env_ids if task_ids[i] == t]
-            first = int(np.flatnonzero(task_ids == t)[0])
-            runs += [{"env_trial": int(i), "task": name, "setting": setting, "episode": int(i) - first} for i in of_task]
-    return runs
 
 
 def print_table(summary: dict) -> None:
@@ -167,19 +138,6 @@ def batch_size() -> int:
     from cronus_jax.sim import rollout
 
     return FLAGS.batch_size or rollout.default_batch_size(256)
-
-
-def pick_video_runs(runs: list[dict], count: int) -> list[int]:
-    """Runs to film, most varied first: the first run of each disturbance type (clean included), then of
-    each remaining setting, then the rest in order."""
-    def firsts(key) -> list[int]:
-        seen: dict = {}
-        for i, r in enumerate(runs):
-            seen.setdefault(key(r), i)
-        return list(seen.values())
-
-    order = firsts(lambda r: r["setting"].disturbance) + firsts(lambda r: r["setting"]) + list(range(len(runs)))
-    return list(dict.fromkeys(order))[:count]
 
 
 def main(argv: list[str]) -> None:

@@ -202,3 +202,15 @@ def run(main: Callable[[list[str]], None]) -> None:
             _fail(str(e))
 
     app.run(guarded, flags_parser=parse_flags)
+
+
+def run_plain(main: Callable[[list[str] | None], int]) -> None:
+    """`run` for an argparse entry point (`python -m ...`): the same quiet start, compilation cache and one-line
+    configuration errors, then exit with main's status."""
+    quiet_startup()
+    enable_compilation_cache()
+    try:
+        status = main(sys.argv[1:])
+    except ConfigError as e:
+        _fail(str(e))
+    sys.exit(status or 0)
