@@ -39,7 +39,7 @@ def test_qwen05b_decoder_count_is_dit_b_plus_an_896_wide_modulator():
 
 
 def test_unknown_variant_names_the_known_ones():
-    with pytest.raises(ConfigError, match=r"unknown config variant 'huge'; expected one of tiny, qwen05b, llama7b"):
+    with pytest.raises(ConfigError, match=r"unknown config variant 'huge'; expected one of tiny, small, qwen05b, llama7b"):
         model_preset("huge")
 
 
@@ -100,7 +100,7 @@ def test_params_tool_reports_a_bad_override_in_one_line():
      "error: --config=configs/nope.py:tiny: [Errno 2] No such file or directory: 'configs/nope.py'; expected a "
      "config file and variant such as configs/post_train.py:tiny."),
     (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:huge"],
-     "error: --config=configs/post_train.py:huge: unknown config variant 'huge'; expected one of tiny, qwen05b, "
+     "error: --config=configs/post_train.py:huge: unknown config variant 'huge'; expected one of tiny, small, qwen05b, "
      "llama7b."),
     (["-m", "cronus_jax.tools.params", "--config", "configs/post_train.py:tiny", "--config.train.stepz=3"],
      "error: --config.train.stepz: the config has no field 'stepz'; did you mean 'steps'?"),

@@ -146,6 +146,7 @@ def train_stage(stage: str, args: argparse.Namespace, deadline: "Deadline") -> b
     config = stage_config(stage, args, frames)
     workdir = Path(args.out) / stage
     if trained_steps(workdir) >= config.train.steps:
+        log(f"{stage}: already trained ({trained_steps(workdir)} steps in {workdir})")
         return True
     log(f"{stage}: {config.train.steps} steps of {args.variant}, M={frames}, batch {config.data.batch_size}")
     with deadline.armed():
