@@ -42,8 +42,8 @@ from cronus_jax.data.tf_runtime import tf
 # The TF-free half of the contract lives in windowing.py (shared with the resident source); these names stay
 # importable from here.
 from cronus_jax.data.windowing import (  # noqa: F401
-    PROMPT_FORMAT_OF_FAMILY, Normalizer, PromptEncoder, action_chunks, normalize, numeric_windows, post_train_batch,
-    pretrain_batch, prompt_encoder, window_indices)
+    PROMPT_FORMAT_OF_FAMILY, Normalizer, PromptEncoder, action_chunks, model_batch, normalize, numeric_windows,
+    post_train_batch, pretrain_batch, prompt_encoder, window_indices)
 
 WEIGHTINGS = ("transitions", "explicit")
 DEFAULT_STATISTICS_DIR = "~/.cache/cronus_jax/statistics"
@@ -344,10 +344,7 @@ class RLDSSource:
         return next(self._iterator)
 
     def batch(self, step: int, size: int) -> Any:
-        raw = self.raw_batch(step, size)
-        if self.stage == "pretrain":
-            return pretrain_batch(raw, self.prompts, self.action_tokenizer)
-        return post_train_batch(raw, self.prompts)
+        return model_batch(self.raw_batch(step, size), self.stage, self.prompts, self.action_tokenizer)
 
     @property
     def assets(self) -> dict[str, Any]:

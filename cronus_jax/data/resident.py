@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cronus_jax.data import DatasetError, oxe, stats
-from cronus_jax.data.windowing import post_train_batch, pretrain_batch, prompt_encoder
+from cronus_jax.data.windowing import model_batch, prompt_encoder
 from cronus_jax.model.config import ConfigError
 
 # ----------------------------------------------------------------------------------------------------
@@ -437,10 +437,7 @@ class ResidentSource:
                 "actions": w.actions, "action_pad_mask": w.action_pad_mask, "instruction": instructions}
 
     def batch(self, step: int, size: int) -> Any:
-        raw = self.raw_batch(step, size)
-        if self.stage == "pretrain":
-            return pretrain_batch(raw, self.prompts, self.action_tokenizer)
-        return post_train_batch(raw, self.prompts)
+        return model_batch(self.raw_batch(step, size), self.stage, self.prompts, self.action_tokenizer)
 
     @property
     def assets(self) -> dict[str, Any]:

@@ -126,6 +126,13 @@ def pretrain_batch(raw: Mapping[str, Any], prompts: PromptEncoder, action_tokeni
     return PretrainBatch(raw["images"]["primary"][:, -1], np.asarray(ids), np.asarray(mask), np.asarray(target))
 
 
+def model_batch(raw: Mapping[str, Any], stage: str, prompts: PromptEncoder, action_tokenizer: Any = None) -> Any:
+    """A raw batch (the pipeline's layout) -> the stage's model batch: PretrainBatch at stage 1, else PostTrainBatch."""
+    if stage == "pretrain":
+        return pretrain_batch(raw, prompts, action_tokenizer)
+    return post_train_batch(raw, prompts)
+
+
 PROMPT_FORMAT_OF_FAMILY = {"llama": "llama2", "qwen2": "qwen2"}
 
 

@@ -178,7 +178,7 @@ def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
     from cronus_jax import robustness
     from cronus_jax.evaluation import policy_loop
     from cronus_jax.evaluation.report import write_report
-    from cronus_jax.evaluation.sweep import plan_runs
+    from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs
     from cronus_jax.policy import InferenceSettings
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
@@ -194,8 +194,7 @@ def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
     tasks = [t for t in args.tasks.split(",") if t] or None
     runs = plan_runs(env, settings, args.trials_per_task, tasks)
     trials = [robustness.Trial(r["task"], r["setting"], r["episode"]) for r in runs]
-    filmed = list(range(min(args.videos, len(runs)))) if name == "multi_frame" else []
-    filmed = pick_filmed(runs, args.videos) if filmed else []
+    filmed = pick_video_runs(runs, args.videos) if name == "multi_frame" and args.videos else []
     start = time.time()
     result = rollout.run_suite(
         env, policy_loop.learned_policy(policy, env), seed=args.seed,
@@ -213,12 +212,6 @@ def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
     if filmed:
         write_videos(env, runs, filmed, result["delivered"], Path(args.out) / "videos", name)
     return out / "trials.json"
-
-
-def pick_filmed(runs: list[dict], count: int) -> list[int]:
-    from cronus_jax.evaluation.sweep import pick_video_runs
-
-    return pick_video_runs(runs, count)
 
 
 def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out: Path, name: str) -> None:
