@@ -253,7 +253,7 @@ def test_guidance_scale_one_equals_the_conditional_prediction(model, params):
     schedule = diffusion.make_schedule(c.diffusion.beta_schedule, c.diffusion.train_steps, c.diffusion.sample_steps)
     cond = lambda x, t: model.apply(params, x, t, chunk, jnp.zeros((B,), bool),  # noqa: E731
                                     method=cronus.CronusVLA.predict_noise)
-    noise = jax.random.normal(jax.random.split(rng)[0], guided.shape)
+    noise, _ = cronus.sampler_draws(c, rng, B)
     conditional = diffusion.ddim_sample(cond, schedule, noise)
     np.testing.assert_allclose(np.asarray(guided), np.asarray(conditional), atol=1e-5)
 
@@ -375,7 +375,7 @@ def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, pa
         cond, uncond = predict(x, t, False), predict(x, t, True)
         return jnp.concatenate([uncond[:, :span] + 1.5 * (cond[:, :span] - uncond[:, :span]), cond[:, span:]], 1)
 
-    noise = jax.random.normal(jax.random.split(rng)[0], partial.shape)
+    noise, _ = cronus.sampler_draws(c, rng, B)
     np.testing.assert_allclose(np.asarray(partial), np.asarray(diffusion.ddim_sample(release_eps, schedule, noise)),
                                atol=1e-5)
     full = cronus.sample_actions(model, params, chunk, rng, guidance_scale=1.5)

@@ -337,10 +337,17 @@ def sample_actions(model: CronusVLA, params: Params, feature_chunk: jax.Array, r
             return guided
         return jnp.where((jnp.arange(x.shape[1]) < guided_steps)[None, :, None], guided, eps[:b])
 
-    keys = jax.vmap(jax.random.split)(diffusion.row_keys(rng, b))  # (B, 2) keys: initial noise, eta noise
-    noise = diffusion.normal_rows(keys[:, 0], (c.decoder.chunk_length, c.decoder.action_dim))
-    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, keys[:, 1], unroll,
+    noise, eta_keys = sampler_draws(c, rng, b)
+    return diffusion.ddim_sample(eps_fn, schedule, noise, c.diffusion.ddim_eta, eta_keys, unroll,
                                  1.0 if clip_denoised else None)
+
+
+def sampler_draws(config: CronusConfig, rng: jax.Array, rows: int) -> tuple[jax.Array, jax.Array]:
+    """What `sample_actions` draws from `rng` for `rows` chunks: the initial noise (rows, K, A), and one key per
+    row for DDIM's eta noise; row i's from its own key alone (`diffusion.row_keys`)."""
+    keys = jax.vmap(jax.random.split)(diffusion.row_keys(rng, rows))
+    noise = diffusion.normal_rows(keys[:, 0], (config.decoder.chunk_length, config.decoder.action_dim))
+    return noise, keys[:, 1]
 
 
 def release_guided_steps(config: CronusConfig) -> int:

@@ -57,14 +57,6 @@ class DemonstratorState(NamedTuple):
     commanded: jax.Array  # (B, 7): the last step's commanded actions, which ``record`` hands to the rollout
 
 
-def _per_trial_keys(keys: jax.Array, state: Any) -> jax.Array:
-    """The rollout's (B, 2) keys as they are; a single (2,) key, one per step for the whole batch, is folded
-    with each trial's id instead, so every trial still draws its own noise."""
-    if keys.ndim == 2:
-        return keys
-    return jax.vmap(lambda t: jax.random.fold_in(keys, t))(state.info["trial_id"])
-
-
 def demonstration_policy(env: ManipulationEnv) -> BatchPolicy:
     """The scripted expert in each trial's demonstrator style (``experts.demonstration_styles``, whose keys the
     trials must carry): it executes the command plus the style's noise and push, and ``record`` gives
@@ -88,7 +80,7 @@ def demonstration_policy(env: ManipulationEnv) -> BatchPolicy:
         info = jax.vmap(env.privileged)(state)
         one = lambda i, e, st, t, k: experts.styled_step(i, e, st, t, k, offset, open_cmd, close_cmd)  # noqa: E731
         executed, commanded, es = jax.vmap(one)(info, ps.expert, style, state.pipeline_state.step,
-                                                _per_trial_keys(keys, state))
+                                                keys)
         return executed, DemonstratorState(expert=es, commanded=commanded)
 
     return BatchPolicy(init=init, step=step, record=lambda ps: {"commanded": ps.commanded})
