@@ -69,6 +69,16 @@ class _NoGpuPluginError(logging.Filter):
         return not record.getMessage().startswith("Jax plugin configuration error")
 
 
+class _ReadOnlyRestoreNotes(logging.Filter):
+    """Drops orbax's notes that a checkpoint opened to be read is opened read-only (every evaluation and every stage
+    that starts from another run's checkpoint restores that way); its other warnings pass."""
+
+    NOTES = ("CheckpointManagerOptions.read_only=True", "Given directory is read only")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith(self.NOTES)
+
+
 def _filter_native_stderr() -> None:
     """Route file descriptor 2 through a thread that drops _NATIVE_NOISE records and passes everything else on as it
     comes (progress bars included); at exit the descriptor is restored and what is left is passed on."""
@@ -109,7 +119,8 @@ def _filter_native_stderr() -> None:
 
 def quiet_startup() -> None:
     """Keep a normal run's output to the progress bar, the results and real warnings: MJX's notes that its optional
-    Warp backend is absent, TensorFlow's and absl's C++ start-up records (`_NATIVE_NOISE`) and, where the machine
+    Warp backend is absent, TensorFlow's and absl's C++ start-up records (`_NATIVE_NOISE`), orbax's read-only restore
+    notes and, where the machine
     has no NVIDIA device, JAX's traceback for its CUDA plugin are left out. Call before TensorFlow, MJX or JAX's
     backends are loaded. `CRONUS_JAX_VERBOSE=1` keeps everything."""
     if os.environ.get(VERBOSE_ENV, "") not in ("", "0"):
@@ -119,6 +130,7 @@ def quiet_startup() -> None:
         sys.meta_path.insert(0, _QuietWarpImport())
     if not os.path.exists("/dev/nvidiactl"):
         logging.getLogger("jax._src.xla_bridge").addFilter(_NoGpuPluginError())
+    logging.getLogger("absl").addFilter(_ReadOnlyRestoreNotes())
     _filter_native_stderr()
 
 

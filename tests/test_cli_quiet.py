@@ -19,6 +19,9 @@ SCRIPT = textwrap.dedent("""
     os.write(2, b"W0000 00:00:1798176911.320066    5874 op_level_cost_estimator.cc:703] Error in PredictCost() x\\n")
     os.write(2, b"W0000 00:00:1798176911.320066    5874 some_kernel.cc:12] a native warning\\n")
     warnings.warn("a Python warning")
+    from absl import logging as absl_logging
+    absl_logging.warning("CheckpointManagerOptions.read_only=True, setting create=False.")
+    absl_logging.warning("an orbax warning")
     import mujoco.mjx  # prints that its optional Warp backend is absent
     print("result")
     print("error: one line", file=sys.stderr)
@@ -39,12 +42,13 @@ def test_quiet_startup_leaves_out_the_chatter_and_keeps_warnings_errors_and_prog
     assert done.returncode == 2
     assert done.stdout.splitlines() == ["result"]
     assert "InitializeLog" not in done.stderr and "cudart_stub" not in done.stderr
-    assert "PredictCost" not in done.stderr
+    assert "PredictCost" not in done.stderr and "read_only=True" not in done.stderr
     for kept in (" 10%|progress", "some_kernel.cc:12] a native warning", "UserWarning: a Python warning",
-                 "error: one line"):
+                 "an orbax warning", "error: one line"):
         assert kept in done.stderr, kept
 
 
 def test_cronus_jax_verbose_keeps_everything():
     done = _run({"CRONUS_JAX_VERBOSE": "1"})
     assert "InitializeLog" in done.stderr and "PredictCost" in done.stderr and "error: one line" in done.stderr
+    assert "read_only=True" in done.stderr
