@@ -25,7 +25,7 @@ import numpy as np
 from absl import flags
 
 from cronus_jax.cli import run
-from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs
+from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs, trial_records, write_videos
 from cronus_jax.model.config import DIT_KERNELS, ConfigError
 
 POLICIES = ("expert", "random")
@@ -119,20 +119,6 @@ def video_key(env: Any, policy: Any) -> str:
     return "delivered" if policy.record is not None else env.task.cameras[0]
 
 
-def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out: str) -> list[str]:
-    """One video per filmed run, from the frames its rollout recorded (filmed[i] -> frames[i])."""
-    from cronus_jax.evaluation.report import write_video
-
-    paths = []
-    for row, i in enumerate(filmed):
-        r = runs[i]
-        name = f"{r['task']}_{r['setting'].name}_{r['episode']}".replace("@", "_").replace(":", "-")
-        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), frames.shape[1])
-        paths.append(str(write_video(frames[row, :steps], f"{out}/videos/{name}.{FLAGS.video_format}",
-                                     fps=env.task.robot.control_hz)))
-    return paths
-
-
 def batch_size() -> int:
     """--batch_size, or the backend's default when it is 0."""
     from cronus_jax.sim import rollout
@@ -178,12 +164,7 @@ def main(argv: list[str]) -> None:
     if bar:
         bar.close()
     elapsed = time.time() - start
-    records = [robustness.TrialResult(
-        task=r["task"], trial_id=robustness.trial_id(r["task"], r["setting"], r["episode"]), setting=r["setting"],
-        success=bool(s), grasp=bool(g), episode=r["episode"],
-        parameters=robustness.trial_parameters(robustness.Trial(r["task"], r["setting"], r["episode"]), FLAGS.seed)
-        if FLAGS.benchmark else {})
-        for r, s, g in zip(runs, result["success"], result["grasp"])]
+    records = trial_records(runs, result, FLAGS.seed, benchmark=bool(FLAGS.benchmark))
     line = summary_line(records)
     print_table(json.loads(line))
     print(f"{len(runs)} trials in {elapsed:.1f} s (including compilation), {60 * len(runs) / elapsed:.1f} trials/min")
@@ -192,7 +173,9 @@ def main(argv: list[str]) -> None:
         paths = write_report(records, FLAGS.out, title=title, model_name=model_name)
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
         if filmed:
-            print(f"wrote {', '.join(write_videos(env, runs, filmed, result[key], FLAGS.out))}")
+            videos = write_videos(env, runs, filmed, result[key], FLAGS.out + "/videos",
+                                  video_format=FLAGS.video_format)
+            print(f"wrote {', '.join(videos)}")
     print(line)
 
 

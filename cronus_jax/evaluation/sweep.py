@@ -51,3 +51,34 @@ def pick_video_runs(runs: list[dict], count: int) -> list[int]:
 
     order = firsts(lambda r: r["setting"].disturbance) + firsts(lambda r: r["setting"]) + list(range(len(runs)))
     return list(dict.fromkeys(order))[:count]
+
+
+def trial_records(runs: list[dict], result: dict, seed: int, benchmark: bool = True) -> list:
+    """One `robustness.TrialResult` per run of a `run_suite` result; `benchmark` records each run's disturbance
+    parameters (its seed and sampled draws)."""
+    from cronus_jax import robustness
+
+    def parameters(r: dict) -> dict:
+        trial = robustness.Trial(r["task"], r["setting"], r["episode"])
+        return robustness.trial_parameters(trial, seed) if benchmark else {}
+
+    return [robustness.TrialResult(
+        task=r["task"], trial_id=robustness.trial_id(r["task"], r["setting"], r["episode"]), setting=r["setting"],
+        success=bool(s), grasp=bool(g), episode=r["episode"], parameters=parameters(r))
+        for r, s, g in zip(runs, result["success"], result["grasp"])]
+
+
+def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out_dir: str, prefix: str = "",
+                 video_format: str = "mp4") -> list[str]:
+    """One video per filmed run in `out_dir`, from the frames its rollout recorded (filmed[i] -> frames[i]), named
+    `<prefix><task>_<setting>_<episode>`."""
+    from cronus_jax.evaluation.report import write_video
+
+    paths = []
+    for row, i in enumerate(filmed):
+        r = runs[i]
+        name = f"{prefix}{r['task']}_{r['setting'].name}_{r['episode']}".replace("@", "_").replace(":", "-")
+        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), frames.shape[1])
+        paths.append(str(write_video(frames[row, :steps], f"{out_dir}/{name}.{video_format}",
+                                     fps=env.task.robot.control_hz)))
+    return paths

@@ -24,6 +24,7 @@ command. A trial's outcome depends on (seed, trial id, checkpoint, settings) alo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -129,13 +130,15 @@ def stage_config(stage: str, args: argparse.Namespace, frames: int = 1) -> Any:
     return config
 
 
-def trained_steps(workdir: Path) -> int:
-    """The last step a workdir's metrics.jsonl logged (0 if none)."""
+def last_logged(workdir: Path) -> dict[str, Any]:
+    """The last line of a workdir's metrics.jsonl ({} if it has none)."""
     path = workdir / "metrics.jsonl"
-    if not path.is_file():
-        return 0
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    return int(json.loads(lines[-1])["step"]) if lines else 0
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()] if path.is_file() else []
+    return json.loads(lines[-1]) if lines else {}
+
+
+def trained_steps(workdir: Path) -> int:
+    return int(last_logged(workdir).get("step", 0))
 
 
 def train_stage(stage: str, args: argparse.Namespace, deadline: "Deadline") -> bool:
@@ -163,7 +166,8 @@ def make_demos(args: argparse.Namespace) -> Path:
     d = config.data
     tasks = tuple(t for t in str(d.sim_tasks).split(",") if t)
     arrays, _, path = resident.ensure_demo_arrays(
-        d.dir, d.sim_suite, tasks, int(d.episodes), int(d.sim_image_size), CronusConfig.from_dict(config.model).image_size,
+        d.dir, d.sim_suite, tasks, int(d.episodes), int(d.sim_image_size),
+        CronusConfig.from_dict(config.model).image_size,
         int(d.seed), int(d.sim_max_steps), d.sim_trials, bool(d.sim_diverse))
     log(f"demos: {len(arrays.episode_lengths)} episodes, {len(arrays.step_episode)} steps")
     return path
@@ -178,7 +182,7 @@ def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
     from cronus_jax import robustness
     from cronus_jax.evaluation import policy_loop
     from cronus_jax.evaluation.report import write_report
-    from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs
+    from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs, trial_records, write_videos
     from cronus_jax.policy import InferenceSettings
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
@@ -203,25 +207,11 @@ def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
         extra={"disturbance": robustness.trial_configs(trials, args.seed)}, max_steps=args.max_steps or None,
         record=("delivered",) if filmed else (), record_runs=np.asarray(filmed) if filmed else None)
     log(f"evaluate {name}: {len(runs)} trials in {time.time() - start:.0f} s (compilation included)")
-    records = [robustness.TrialResult(
-        task=r["task"], trial_id=robustness.trial_id(r["task"], r["setting"], r["episode"]), setting=r["setting"],
-        success=bool(s), grasp=bool(g), episode=r["episode"],
-        parameters=robustness.trial_parameters(t, args.seed))
-        for r, t, s, g in zip(runs, trials, result["success"], result["grasp"])]
-    write_report(records, out, title=f"{name} on SimplerEnv-OR ({args.suite})", model_name=name)
+    write_report(trial_records(runs, result, args.seed), out, title=f"{name} on SimplerEnv-OR ({args.suite})",
+                 model_name=name)
     if filmed:
-        write_videos(env, runs, filmed, result["delivered"], Path(args.out) / "videos", name)
+        write_videos(env, runs, filmed, result["delivered"], str(Path(args.out) / "videos"), f"{name}_")
     return out / "trials.json"
-
-
-def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out: Path, name: str) -> None:
-    from cronus_jax.evaluation.report import write_video
-
-    for row, i in enumerate(filmed):
-        r = runs[i]
-        steps = min(int(env.task.trials["episode_steps"][r["env_trial"]]), frames.shape[1])
-        label = f"{name}_{r['task']}_{r['setting'].name}_{r['episode']}".replace("@", "_").replace(":", "-")
-        write_video(frames[row, :steps], out / f"{label}.mp4", fps=env.task.robot.control_hz)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -257,7 +247,8 @@ def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0, draws: int = 
     diff = a.astype(float) - b.astype(float)
     idx = rng.integers(0, len(diff), (draws, len(diff)))
     boot = diff[idx].mean(1)
-    return {"difference": float(diff.mean()), "ci95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]}
+    ci95 = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
+    return {"difference": float(diff.mean()), "ci95": ci95}
 
 
 def policy_summary(records: list) -> dict[str, Any]:
@@ -357,10 +348,12 @@ def write_summary(args: argparse.Namespace) -> Path:
     summary: dict[str, Any] = {name: policy_summary(records[name]) for name in POLICIES}
     key = lambda r: (r.setting.name, r.trial_id)  # noqa: E731 - the same trial under the same setting
     single = {key(r): r.success for r in records["single_frame"]}
-    pairs = [(r.success, single[key(r)]) for r in records["multi_frame"] if r.setting.name == "clean" and key(r) in single]
+    pairs = [(r.success, single[key(r)]) for r in records["multi_frame"]
+             if r.setting.name == "clean" and key(r) in single]
     a, b = (np.asarray(v, bool) for v in zip(*pairs)) if pairs else (np.zeros(0, bool), np.zeros(0, bool))
     summary["paired_clean_difference"] = paired_difference(a, b) if pairs else {"difference": 0.0, "ci95": [0.0, 0.0]}
-    summary["training"] = {stage: last_metrics(out / stage) for stage in ("pretrain",) + POLICIES}
+    summary["training"] = {stage: {"step": int(last["step"]), "loss": float(last["loss"])}
+                           for stage, last in ((s, last_logged(out / s)) for s in ("pretrain",) + POLICIES)}
     meta = {k: v for k, v in vars(args).items() if k not in ("out", "stages", "time_limit_s")}
     meta["command"] = " ".join(sys.argv[1:]) if sys.argv[1:] else f"--out {args.out}"
     summary["experiment"] = meta
@@ -368,12 +361,6 @@ def write_summary(args: argparse.Namespace) -> Path:
     (out / "report.md").write_text(report_markdown(summary, meta))
     plot_summary(summary, out / "success_by_setting.png")
     return out / "report.md"
-
-
-def last_metrics(workdir: Path) -> dict[str, float]:
-    lines = [ln for ln in (workdir / "metrics.jsonl").read_text().splitlines() if ln.strip()]
-    last = json.loads(lines[-1])
-    return {"step": int(last["step"]), "loss": float(last["loss"])}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -389,23 +376,18 @@ class Deadline:
     def passed(self) -> bool:
         return self.end is not None and time.time() >= self.end
 
+    @contextlib.contextmanager
     def armed(self):
-        deadline = self
-
-        class _Armed:
-            def __enter__(self):
-                self.timer = None
-                if deadline.end is not None:
-                    self.timer = threading.Timer(max(deadline.end - time.time(), 0.0),
-                                                 lambda: os.kill(os.getpid(), signal.SIGTERM))
-                    self.timer.daemon = True
-                    self.timer.start()
-
-            def __exit__(self, *exc):
-                if self.timer is not None:
-                    self.timer.cancel()
-
-        return _Armed()
+        timer = None
+        if self.end is not None:
+            timer = threading.Timer(max(self.end - time.time(), 0.0), lambda: os.kill(os.getpid(), signal.SIGTERM))
+            timer.daemon = True
+            timer.start()
+        try:
+            yield
+        finally:
+            if timer is not None:
+                timer.cancel()
 
 
 def log(message: str) -> None:
