@@ -43,10 +43,8 @@ def _batch_size(episodes: int) -> int:
     return default_batch_size(min(episodes + max(2, episodes // 4), 64))
 
 
-def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, image_size: int, seed: int = 0,
-                 max_steps: int = 0, trials: str = "evaluation", diverse: bool = False) -> tuple[str, str]:
-    """-> (data dir, dataset name) of the cached set, generating it first if it is not there yet. `trials`
-    ("evaluation" or "demonstration") and `diverse` are ``generate``'s."""
+def check_request(episodes: int, image_size: int, trials: str, diverse: bool) -> None:
+    """Raise a one-sentence ConfigError naming the data.* field of a demonstration set that cannot be made."""
     from cronus_jax.data.generate import TRIAL_SETS
 
     if trials not in TRIAL_SETS:
@@ -57,6 +55,13 @@ def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, i
         raise ConfigError(f"data.episodes={episodes} must be >= 1 for data.source='sim'.")
     if image_size < 16:
         raise ConfigError(f"data.sim_image_size={image_size} must be >= 16.")
+
+
+def ensure_demos(root: str, suite: str, tasks: tuple[str, ...], episodes: int, image_size: int, seed: int = 0,
+                 max_steps: int = 0, trials: str = "evaluation", diverse: bool = False) -> tuple[str, str]:
+    """-> (data dir, dataset name) of the cached set, generating it first if it is not there yet. `trials`
+    ("evaluation" or "demonstration") and `diverse` are ``generate``'s."""
+    check_request(episodes, image_size, trials, diverse)
     base = Path(os.path.expanduser(root or DEFAULT_ROOT))
     target = base / cache_key(suite, tasks, episodes, image_size, seed, max_steps, trials, diverse)
     name = oxe.generated_dataset_name(suite)

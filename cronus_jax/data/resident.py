@@ -568,14 +568,7 @@ def ensure_demo_arrays(root: str, suite: str, tasks: tuple[str, ...], episodes: 
     then read from the cache."""
     from cronus_jax.data import demos, generate
 
-    if episodes < 1:
-        raise ConfigError(f"data.episodes={episodes} must be >= 1 for data.source='sim'.")
-    if sim_image_size < 16:
-        raise ConfigError(f"data.sim_image_size={sim_image_size} must be >= 16.")
-    if trials not in generate.TRIAL_SETS:
-        raise ConfigError(f"data.sim_trials={trials!r}; expected one of {', '.join(generate.TRIAL_SETS)}.")
-    if not isinstance(diverse, bool):
-        raise ConfigError(f"data.sim_diverse={diverse!r}; expected True or False.")
+    demos.check_request(episodes, sim_image_size, trials, diverse)
     name = oxe.generated_dataset_name(suite)  # checks the suite before anything is simulated
     std = oxe.standardization(name)
     base = Path(os.path.expanduser(root or demos.DEFAULT_ROOT))
