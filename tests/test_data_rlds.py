@@ -2,6 +2,7 @@
 one-sentence errors, statistics and their cache, and per-process sharding."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -223,3 +224,17 @@ def test_each_process_reads_a_disjoint_part(written):
     assert set().union(*parts) == everything and sum(len(p) for p in parts) == len(everything)
     with pytest.raises(DatasetError, match="process_index=3 is outside 0..2"):
         rlds.process_split("train", 3, 3)
+
+
+@pytest.mark.parametrize("feature, value, found", [
+    (F.Image(shape=(32, 32, 4), encoding_format="png"), np.zeros((32, 32, 4), np.uint8), r"\(32, 32, 4\) uint8"),
+    (F.Image(shape=(32, 32, 3), dtype=np.uint16, encoding_format="png"), np.zeros((32, 32, 3), np.uint16),
+     r"\(32, 32, 3\) uint16"),
+])
+def test_a_wrong_image_feature_is_named_as_found_and_as_expected(tmp_path, feature, value, found):
+    """The message gives the image feature's own shape and dtype, then the expected (H, W, 3) uint8."""
+    _bridge_like(tmp_path, ("observation/image_0", feature, value))
+    with pytest.raises(DatasetError) as info:
+        rlds.open_dataset(rlds.resolve_dataset_dir(tmp_path, "bridge_dataset"), oxe.BRIDGE)
+    assert re.search(rf"steps/observation/image_0 is an encoded image feature of shape {found}; expected an encoded "
+                     r"image feature of shape \(H, W, 3\) uint8 \(the bridge layout\)\.$", str(info.value)), info.value

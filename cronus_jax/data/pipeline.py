@@ -39,6 +39,7 @@ import numpy as np
 
 from cronus_jax.data import DatasetError, oxe, rlds
 from cronus_jax.data.tf_runtime import tf
+from cronus_jax.model.config import NON_NEGATIVE_INT, POSITIVE, POSITIVE_INT, check_fields
 # The TF-free half of the contract lives in windowing.py (shared with the resident source); these names stay
 # importable from here.
 from cronus_jax.data.windowing import (  # noqa: F401
@@ -74,15 +75,14 @@ class PipelineSpec:
         if not self.mixture:
             raise DatasetError("data.datasets is empty; expected at least one 'name:weight' entry.")
         for name, weight in self.mixture:
-            if not weight > 0:
-                raise DatasetError(f"data.datasets gives {name!r} the weight {weight}; expected a weight > 0.")
+            if not POSITIVE.holds(weight):
+                raise DatasetError(f"data.datasets gives {name!r} the weight {weight}; expected a weight "
+                                   f"{POSITIVE.describe()}.")
         if self.weighting not in WEIGHTINGS:
             raise DatasetError(f"data.weighting={self.weighting!r}; expected one of {WEIGHTINGS}.")
-        for key in ("num_frames", "chunk_length", "image_size", "threads", "prefetch"):
-            if int(getattr(self, key)) < 1:
-                raise DatasetError(f"{key}={getattr(self, key)} must be >= 1.")
-        if not self.ram_budget_gb > 0:
-            raise DatasetError(f"data.ram_budget_gb={self.ram_budget_gb} must be > 0.")
+        check_fields("", self, {"num_frames": POSITIVE_INT, "chunk_length": POSITIVE_INT, "image_size": POSITIVE_INT})
+        check_fields("data", self, {"shuffle_buffer": NON_NEGATIVE_INT, "threads": POSITIVE_INT,
+                                    "ram_budget_gb": POSITIVE, "prefetch": POSITIVE_INT, "seed": NON_NEGATIVE_INT})
         if "primary" not in self.cameras:
             raise DatasetError(f"cameras={self.cameras}; expected 'primary' among them (the model's view).")
 

@@ -33,11 +33,19 @@ class Field:
     dtype: str = "float32"
 
     def describe(self) -> str:
+        """This form in words, its own shape and dtype included: what was expected, or what a dataset holds."""
         if self.kind == "image":
-            return "an encoded image feature of shape (H, W, 3) uint8"
+            return f"an encoded image feature of shape {_image_shape_text(self.shape)} {self.dtype}"
         if self.kind == "text":
             return "a text (string) feature"
         return f"a tensor of shape {self.shape} {self.dtype}"
+
+
+def _image_shape_text(shape: tuple[int | None, ...]) -> str:
+    """(None, None, 3) -> '(H, W, 3)': an unfixed height or width by its name, as the expected form writes it."""
+    names = ("H", "W")
+    parts = [names[i] if d is None and i < 2 else str(d) for i, d in enumerate(shape)]
+    return f"({', '.join(parts)})"
 
 
 IMAGE, TEXT, FLAG = Field("image", (None, None, 3), "uint8"), Field("text", (), "string"), Field("tensor", (), "bool")

@@ -7,6 +7,8 @@ sees these validated dataclasses, so a typo or a bad value fails here, before an
 from __future__ import annotations
 
 import dataclasses
+import math
+from numbers import Integral, Real
 from typing import Any, Mapping
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -24,6 +26,103 @@ DIT_KERNELS = ("xla", "reduce", "pallas", "auto", "cudnn")
 
 class ConfigError(ValueError):
     """A configuration value a user wrote is wrong; the message names it and what was expected."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """The values a numeric config field may take: integers, or finite numbers (never NaN or Inf), between `low`
+    and `high` (each bound included unless marked open); with `none_means` set, also None (the text says what None
+    does); with `count` set, a sequence of that many such values."""
+
+    integer: bool = False
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    none_means: str = ""
+    count: int | None = None
+
+    def holds(self, value: Any) -> bool:
+        if value is None:
+            return bool(self.none_means)
+        if self.count is not None:
+            return (isinstance(value, (tuple, list)) and len(value) == self.count
+                    and all(self._holds_one(v) for v in value))
+        return self._holds_one(value)
+
+    def _holds_one(self, value: Any) -> bool:
+        if isinstance(value, bool) or not isinstance(value, Integral if self.integer else Real):
+            return False  # True is an int to Python, never a count or a rate to a config
+        if not math.isfinite(value):
+            return False
+        above = self.low is None or (value > self.low if self.low_open else value >= self.low)
+        below = self.high is None or (value < self.high if self.high_open else value <= self.high)
+        return above and below
+
+    def describe(self) -> str:
+        """E.g. '> 0 (a finite number)', 'in [0, 1) (a finite number)', '>= 1 (an integer, or None: ...)'."""
+        if self.low is not None and self.high is not None:
+            bounds = (f"in {'(' if self.low_open else '['}{self.low:g}, {self.high:g}"
+                      f"{')' if self.high_open else ']'}")
+        elif self.low is not None:
+            bounds = f"{'>' if self.low_open else '>='} {self.low:g}"
+        elif self.high is not None:
+            bounds = f"{'<' if self.high_open else '<='} {self.high:g}"
+        else:
+            bounds = ""
+        kind = "an integer" if self.integer else "a finite number"
+        if self.count is not None:
+            kinds = "integers" if self.integer else "finite numbers"
+            return f"{self.count} {kinds}" + (f", each {bounds}" if bounds else "")
+        kind += f", or None: {self.none_means}" if self.none_means else ""
+        return f"{bounds} ({kind})" if bounds else kind
+
+
+POSITIVE_INT = Domain(integer=True, low=1)
+NON_NEGATIVE_INT = Domain(integer=True, low=0)
+POSITIVE = Domain(low=0, low_open=True)
+NON_NEGATIVE = Domain(low=0)
+PROBABILITY = Domain(low=0, high=1)
+
+
+def check_domain(name: str, value: Any, domain: Domain) -> None:
+    """Raise a one-sentence ConfigError naming the field `name` (its dotted path) unless `domain` holds `value`."""
+    if not domain.holds(value):
+        raise ConfigError(f"{name}={value!r} must be {domain.describe()}.")
+
+
+def check_fields(prefix: str, settings: Any, domains: Mapping[str, Domain]) -> None:
+    """`check_domain` for each named field of `settings` (a dataclass or a ConfigDict), named `prefix.field`."""
+    for key, domain in domains.items():
+        check_domain(f"{prefix}.{key}" if prefix else key, getattr(settings, key), domain)
+
+
+# The domain of every numeric field of the model's settings (the checks across fields are in each `validate`).
+VIT_DOMAINS = {
+    "width": POSITIVE_INT, "depth": POSITIVE_INT, "heads": POSITIVE_INT, "mlp_dim": POSITIVE_INT,
+    "patch_size": POSITIVE_INT, "image_size": POSITIVE_INT, "num_registers": NON_NEGATIVE_INT,
+    "layer_scale": Domain(low=0, low_open=True, none_means="no LayerScale"), "norm_eps": POSITIVE,
+    "pixel_mean": Domain(count=3), "pixel_std": Domain(low=0, low_open=True, count=3),
+    "feature_block": Domain(integer=True),
+}
+LLM_DOMAINS = {
+    "vocab_size": POSITIVE_INT, "width": POSITIVE_INT, "depth": POSITIVE_INT, "heads": POSITIVE_INT,
+    "kv_heads": POSITIVE_INT, "mlp_dim": POSITIVE_INT, "rope_theta": POSITIVE, "norm_eps": POSITIVE,
+}
+DECODER_DOMAINS = {
+    "width": POSITIVE_INT, "depth": POSITIVE_INT, "heads": POSITIVE_INT, "mlp_ratio": POSITIVE,
+    "action_dim": POSITIVE_INT, "chunk_length": POSITIVE_INT,
+    "num_div_chunks": Domain(integer=True, low=1, none_means="one chunk per past frame"), "norm_eps": POSITIVE,
+}
+DIFFUSION_DOMAINS = {
+    "train_steps": POSITIVE_INT, "repeated_steps": POSITIVE_INT, "sample_steps": POSITIVE_INT,
+    "guidance_scale": NON_NEGATIVE,  # 0: the unconditional prediction, 1: the conditional one, above: guided
+    "cfg_dropout": Domain(low=0, high=1, high_open=True), "ddim_eta": PROBABILITY,
+}
+CRONUS_DOMAINS = {
+    "num_past_frames": NON_NEGATIVE_INT, "action_bins": POSITIVE_INT,
+    "action_vocab_end": Domain(integer=True, low=1, none_means="the LLM's vocabulary size"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,8 +152,7 @@ class ViTConfig:
         return int(self.class_token) + self.num_registers
 
     def validate(self, name: str) -> None:
-        _positive(name, width=self.width, depth=self.depth, heads=self.heads, mlp_dim=self.mlp_dim,
-                  patch_size=self.patch_size, image_size=self.image_size)
+        check_fields(name, self, VIT_DOMAINS)
         if self.width % self.heads:
             raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
         if self.image_size % self.patch_size:
@@ -84,8 +182,7 @@ class LLMConfig:
         return self.width // self.heads
 
     def validate(self, name: str) -> None:
-        _positive(name, vocab_size=self.vocab_size, width=self.width, depth=self.depth, heads=self.heads,
-                  kv_heads=self.kv_heads, mlp_dim=self.mlp_dim)
+        check_fields(name, self, LLM_DOMAINS)
         if self.width % self.heads:
             raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
         if self.heads % self.kv_heads:
@@ -124,12 +221,9 @@ class DecoderConfig:
                 object.__setattr__(self, key, value)
 
     def validate(self, name: str) -> None:
-        _positive(name, width=self.width, depth=self.depth, heads=self.heads, action_dim=self.action_dim,
-                  chunk_length=self.chunk_length)
+        check_fields(name, self, DECODER_DOMAINS)
         if self.width % self.heads:
             raise ConfigError(f"{name}.width={self.width} must be divisible by {name}.heads={self.heads}.")
-        if self.num_div_chunks is not None and self.num_div_chunks < 1:
-            raise ConfigError(f"{name}.num_div_chunks={self.num_div_chunks} must be >= 1 or None.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,15 +237,12 @@ class DiffusionConfig:
     ddim_eta: float = 0.0
 
     def validate(self, name: str) -> None:
-        _positive(name, train_steps=self.train_steps, repeated_steps=self.repeated_steps,
-                  sample_steps=self.sample_steps)
+        check_fields(name, self, DIFFUSION_DOMAINS)
         if self.beta_schedule not in BETA_SCHEDULES:
             raise ConfigError(f"{name}.beta_schedule={self.beta_schedule!r}; expected one of {BETA_SCHEDULES}.")
         if self.sample_steps > self.train_steps:
             raise ConfigError(f"{name}.sample_steps={self.sample_steps} exceeds "
                               f"{name}.train_steps={self.train_steps}.")
-        if not 0.0 <= self.cfg_dropout < 1.0:
-            raise ConfigError(f"{name}.cfg_dropout={self.cfg_dropout} must lie in [0, 1).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,8 +296,7 @@ class CronusConfig:
             raise ConfigError("model.siglip.image_size and model.dino.image_size must match.")
         if self.projector not in PROJECTOR_KINDS:
             raise ConfigError(f"model.projector={self.projector!r}; expected one of {PROJECTOR_KINDS}.")
-        if self.num_past_frames < 0:
-            raise ConfigError(f"model.num_past_frames={self.num_past_frames} must be >= 0.")
+        check_fields("model", self, CRONUS_DOMAINS)
         if self.llm.width < self.num_div_chunks:
             raise ConfigError(f"model.llm.width={self.llm.width} is smaller than the "
                               f"{self.num_div_chunks} DIV chunks.")
@@ -266,8 +356,3 @@ def _build(cls, d: Any, name: str):
     except TypeError as e:  # a required field is missing
         raise ConfigError(f"{name}: {e}") from None
 
-
-def _positive(name: str, **values: int) -> None:
-    for key, value in values.items():
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ConfigError(f"{name}.{key}={value!r} must be a positive integer.")

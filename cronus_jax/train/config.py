@@ -4,13 +4,38 @@ on the command line, e.g. `--config.optim.lr=2e-5`). Defaults are the official r
 
 from __future__ import annotations
 
+from typing import Any
+
 import ml_collections
 
+from cronus_jax.model.config import NON_NEGATIVE_INT, POSITIVE, POSITIVE_INT, Domain, check_fields
 from cronus_jax.model.presets import model_preset
 
 # Per variant: (global batch, steps) of the release, and what the tiny CPU run uses instead.
 RELEASE_SCHEDULE = {"tiny": (8, 300), "small": (128, 4_000), "qwen05b": (1024, 40_000), "llama7b": (512, 50_000)}
 TRAINED_FROM_SCRATCH = ("tiny", "small")  # no published weights: trained here from simulator demonstrations
+
+# The domain of every numeric field outside `model` (CronusConfig.validate) and `optim` (optim.check_optim), by
+# section ("" = the top level). data.batch_size is the plan's: a positive multiple of the devices.
+FIELD_DOMAINS = {
+    "": {"seed": NON_NEGATIVE_INT},
+    "data": {"episodes": POSITIVE_INT, "episode_length": POSITIVE_INT,
+             "sim_image_size": Domain(integer=True, low=16),  # the renderer's smallest frame
+             "sim_max_steps": NON_NEGATIVE_INT,  # 0: each task's own length
+             "prompt_length": POSITIVE_INT, "seed": NON_NEGATIVE_INT,
+             "shuffle_buffer": NON_NEGATIVE_INT,  # 0 or 1: no shuffling
+             "threads": POSITIVE_INT, "ram_budget_gb": POSITIVE, "prefetch": POSITIVE_INT},
+    "train": {"steps": POSITIVE_INT, "log_every": POSITIVE_INT, "checkpoint_every": POSITIVE_INT,
+              "keep_last": POSITIVE_INT,
+              "keep_every": Domain(integer=True, low=1, none_means="only the last train.keep_last are kept")},
+}
+
+
+def check_domains(config: Any) -> None:
+    """Raise a one-sentence ConfigError naming the first field of FIELD_DOMAINS whose value is outside its
+    domain (NaN and Inf never are inside one)."""
+    for section, domains in FIELD_DOMAINS.items():
+        check_fields(section, config[section] if section else config, domains)
 
 
 def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:

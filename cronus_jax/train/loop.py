@@ -21,6 +21,7 @@ from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
 from cronus_jax.model.layers import ATTENTION_CHOICES, REMAT_POLICIES, resolve_attention
 from cronus_jax.train import checkpoint, optim, sharding
+from cronus_jax.train.config import check_domains
 from cronus_jax.train.state import STAGES, TrainState, init_state, train_step
 
 PRECISIONS = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -53,9 +54,9 @@ def plan(config: Any, devices=None) -> Plan:
     if config.stage not in STAGES:
         raise ConfigError(f"stage={config.stage!r}; expected one of {STAGES}.")
     model_config = CronusConfig.from_dict(config.model)
+    check_domains(config)
     steps, batch = int(config.train.steps), int(config.data.batch_size)
-    if steps < 1:
-        raise ConfigError(f"train.steps={steps} must be >= 1.")
+    optim.check_optim(config.optim, steps)
     if config.train.precision not in PRECISIONS:
         raise ConfigError(f"train.precision={config.train.precision!r}; expected one of {tuple(PRECISIONS)}.")
     first_device = (jax.devices() if devices is None else devices)[0]  # the step's devices, not the default backend
@@ -69,9 +70,6 @@ def plan(config: Any, devices=None) -> Plan:
     if config.train.attention == "cudnn" and (first_device.platform != "gpu" or config.train.precision == "float32"):
         raise ConfigError("train.attention='cudnn' needs an NVIDIA GPU and train.precision=bfloat16; use 'xla'.")
     dtype = PRECISIONS[config.train.precision]
-    for key in ("log_every", "checkpoint_every", "keep_last"):
-        if int(config.train[key]) < 1:
-            raise ConfigError(f"train.{key}={config.train[key]} must be >= 1.")
     for part in config.init.parts:
         if part not in MODEL_PARTS:
             raise ConfigError(f"init.parts has {part!r}; expected some of {MODEL_PARTS}.")
@@ -267,8 +265,8 @@ def train(config: Any, workdir: str | Path, source: BatchSource | None = None, p
 def _train(config: Any, workdir: Path, source: BatchSource | None, progress: bool, preempt: "_Preemption") -> dict:
     s = setup(config)
     p, mesh = s.plan, s.mesh
+    source = make_source(config, p) if source is None else source  # its data.* checks run before anything is written
     workdir.mkdir(parents=True, exist_ok=True)
-    source = make_source(config, p) if source is None else source
     mgr = checkpoint.manager(workdir, int(config.train.keep_last), config.train.keep_every)
     if mgr.latest_step() is not None:
         abstract = jax.tree_util.tree_map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),

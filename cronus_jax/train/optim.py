@@ -3,22 +3,41 @@ scales by parameter path, gradient accumulation, and the learning-rate schedule.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from typing import Any, Sequence
 
 import jax
 import optax
 
-from cronus_jax.model.config import ConfigError
+from cronus_jax.model.config import (
+    NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, POSITIVE_INT, ConfigError, Domain, check_fields)
 
 SCHEDULES = ("constant", "linear", "cosine")
+DECAY_RATE = Domain(low=0, high=1, high_open=True)  # Adam's betas, the EMA's decay: at 1 the average never moves
+OPTIM_DOMAINS = {
+    "lr": POSITIVE, "warmup_steps": NON_NEGATIVE_INT, "clip": POSITIVE, "weight_decay": NON_NEGATIVE,
+    "b1": DECAY_RATE, "b2": DECAY_RATE, "eps": POSITIVE, "grad_accum": POSITIVE_INT,
+    "ema_decay": dataclasses.replace(DECAY_RATE, none_means="no EMA of the parameters"),
+}
+LR_SCALE = NON_NEGATIVE  # 0 trains a part with no update at all, as freezing it does
+
+
+def check_optim(optim: Any, total_steps: int) -> None:
+    """Raise a one-sentence ConfigError naming the first `optim.*` value outside its domain: every numeric field,
+    the schedule, the lr_scales entries, and a warm-up that would last all `total_steps` of the run."""
+    check_fields("optim", optim, OPTIM_DOMAINS)
+    if optim.schedule not in SCHEDULES:
+        raise ConfigError(f"optim.schedule={optim.schedule!r}; expected one of {SCHEDULES}.")
+    if optim.warmup_steps and optim.warmup_steps >= total_steps:
+        raise ConfigError(f"optim.warmup_steps={optim.warmup_steps} must be < train.steps={total_steps}, or the "
+                          "learning rate never reaches optim.lr.")
+    parse_lr_scales(optim.get("lr_scales", ""))
 
 
 def learning_rate(optim: Any, total_steps: int) -> optax.Schedule:
     """lr with optional linear warm-up, then constant, linear decay to 0, or cosine decay to 0."""
     lr, warmup = float(optim.lr), int(optim.warmup_steps)
-    if optim.schedule not in SCHEDULES:
-        raise ConfigError(f"optim.schedule={optim.schedule!r}; expected one of {SCHEDULES}.")
     decay_steps = max(total_steps - warmup, 1)
     main = {"constant": optax.constant_schedule(lr),
             "linear": optax.linear_schedule(lr, 0.0, decay_steps),
@@ -55,9 +74,9 @@ def parse_lr_scales(text: str) -> tuple[tuple[str, float], ...]:
             scale = float(value) if sep and pattern else float("nan")
         except ValueError:
             scale = float("nan")
-        if not scale >= 0:
-            raise ConfigError(f"optim.lr_scales entry {entry!r}; expected 'pattern=scale' with a scale >= 0, "
-                              "e.g. 'backbone=0.1'.")
+        if not LR_SCALE.holds(scale):
+            raise ConfigError(f"optim.lr_scales entry {entry!r}; expected 'pattern=scale' with a scale "
+                              f"{LR_SCALE.describe()}, e.g. 'backbone=0.1'.")
         try:
             re.compile(pattern)
         except re.error as e:
@@ -82,10 +101,7 @@ def part_labels(params: Any, freeze: Sequence[str], lr_scales: Sequence[tuple[st
 
 def make_optimizer(optim: Any, total_steps: int, params: Any) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """-> (the transformation, its lr schedule). `params` may be abstract (only paths are read)."""
-    if float(optim.clip) <= 0:
-        raise ConfigError(f"optim.clip={optim.clip} must be positive (the release clips at 1.0).")
-    if int(optim.grad_accum) < 1:
-        raise ConfigError(f"optim.grad_accum={optim.grad_accum} must be >= 1.")
+    check_optim(optim, total_steps)
     schedule = learning_rate(optim, total_steps)
 
     def adamw(scale: float) -> optax.GradientTransformation:
