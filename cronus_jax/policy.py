@@ -5,7 +5,9 @@ One compiled step per batch size: resize to the model's resolution (and an optio
 backbone pass on the current frame, the FIFO of past features, DDIM with guidance, the adaptive ensemble
 over recent chunks or chunked execution, and unnormalisation with the bundle's dataset statistics
 (identity where the bundle has none). The history resets on `reset()` and whenever the instruction
-changes. The evaluation loop (`evaluation.policy_loop`) runs the same pure step (`act_step`).
+changes. `Policy.episode_step` is that step on an explicit `Episode` (the history as a value), so that one
+policy steps many histories: the server's clients. The evaluation loop (`evaluation.policy_loop`) runs the same
+pure step (`act_step`).
 """
 
 from __future__ import annotations
@@ -106,6 +108,40 @@ def action_bounds(statistics: dict | None, action_dim: int) -> tuple[jax.Array, 
         return None
     mask = stats.get("mask", [True] * (action_dim - 1) + [False])
     return (jnp.asarray(stats["q01"], jnp.float32), jnp.asarray(stats["q99"], jnp.float32), jnp.asarray(mask, bool))
+
+
+UNNAMED_DATASET = "default"  # the key of statistics stored without a dataset name
+
+
+def dataset_statistics(statistics: dict | None) -> dict[str, dict]:
+    """Every dataset's statistics a checkpoint stores, by dataset name: its `datasets` entry, or else the one
+    dataset's statistics at the top, under their `dataset` name (UNNAMED_DATASET without one); {} without any."""
+    statistics = statistics or {}
+    if statistics.get("datasets"):
+        return dict(statistics["datasets"])
+    if not statistics.get("action"):
+        return {}
+    return {statistics.get("dataset") or UNNAMED_DATASET: {k: v for k, v in statistics.items() if k != "dataset"}}
+
+
+def select_statistics(statistics: dict | None, unnorm_key: str | None) -> tuple[str | None, dict | None]:
+    """(key, that dataset's statistics) to unnormalise actions with: the dataset `unnorm_key` names, or the only
+    one where it is None; (None, None) where the checkpoint stores none. A missing key among several datasets and
+    an unknown key are ConfigErrors that list the stored keys."""
+    stored = dataset_statistics(statistics)
+    keys = ", ".join(repr(k) for k in sorted(stored))
+    if unnorm_key is not None and not stored:
+        raise ConfigError(f"unnorm_key={unnorm_key!r} names statistics, but the checkpoint holds none; expected no "
+                          "unnorm_key (its actions are used as the model outputs them).")
+    if unnorm_key is None:
+        if len(stored) > 1:
+            raise ConfigError(f"unnorm_key is not set and the checkpoint holds the statistics of {len(stored)} "
+                              f"datasets; expected unnorm_key to name one of {keys}.")
+        return next(iter(stored.items()), (None, None))
+    if unnorm_key not in stored:
+        raise ConfigError(f"unnorm_key={unnorm_key!r} is not among the checkpoint's statistics; expected one of "
+                          f"{keys}.")
+    return unnorm_key, stored[unnorm_key]
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -230,6 +266,27 @@ def _chunk_step(model, params, state: ActState, images, ids, mask, rng, settings
     return action, ActState(fifo, state.ensemble, chunk, age + 1)
 
 
+class Episode(NamedTuple):
+    """One caller's history since its reset, the explicit state that `Policy.episode_step` maps to the next: the
+    step's arrays, the instructions they were built for (None before the first step), and the steps taken (the
+    diffusion noise's key folds it in)."""
+
+    act: ActState
+    instructions: tuple[str, ...] | None
+    steps: int
+
+    @property
+    def batch(self) -> int:
+        return self.act.chunk_age.shape[0]
+
+
+def episode_nbytes(episode: Episode) -> int:
+    """The bytes of an episode's arrays, float32 and int32: per row 4 * ((M - 1)*D + (h + 1)*K*A + 3) for M frames
+    (the FIFO's M - 1 past features of width D), h ensembled chunks and the executing one, of K actions of A numbers,
+    and three counters. Its instructions are host strings beside them."""
+    return sum(leaf.nbytes for leaf in jax.tree_util.tree_leaves(episode.act))
+
+
 def _tokenizer(spec: dict) -> Any:
     return text.ByteTokenizer() if spec.get("kind") == "bytes" else text.load_tokenizer(spec["path"])
 
@@ -242,6 +299,8 @@ class Policy:
     (cuDNN's on an NVIDIA GPU in bf16, else XLA's; `self.attention` is the one chosen). The defaults ("auto"
     attention, the "auto" DiT of `dit.resolved_kernels`, cuBLASLt, serial graphs, separate dots) are the fastest
     measured (BENCHMARKS.md, Inference, "Measurements behind the defaults").
+    `unnorm_key`: the dataset of `statistics` whose q01/q99 unnormalise the actions (`select_statistics`), needed
+    where the checkpoint stores several; `self.unnorm_key` and `self.unnorm_statistics` are the ones in use.
     `gemms`, `graphs`: how the step's matmuls and CUDA graphs compile on the GPU (`gpu_compiler_options`, whose
     default `dots="separate"` it keeps: no copy of the weights each step). `params` come in the stored layout;
     `self.params` are in the model's inference layout (`cronus.inference_params`), bound to the step whenever they
@@ -252,7 +311,7 @@ class Policy:
     def __init__(self, config: CronusConfig, params: Any, tokenizer: Any, prompt_format: str,
                  statistics: dict | None = None, *, settings: InferenceSettings = InferenceSettings(),
                  seed: int = 0, dtype=jnp.bfloat16, dit_kernels: str = "auto", attention: str = "auto",
-                 gemms: str = "cublaslt", graphs: str = "serial"):
+                 gemms: str = "cublaslt", graphs: str = "serial", unnorm_key: str | None = None):
         self.config, self.tokenizer, self.prompt_format = config, tokenizer, prompt_format
         self.settings = settings.check(config.decoder.chunk_length)
         self.horizon = settings.horizon or 7
@@ -263,7 +322,8 @@ class Policy:
         self.model = cronus.CronusVLA(config, dtype, attention_impl=self.attention, dit_kernels=dit_kernels,
                                       inference_layout=True)
         self.rng = jax.random.key(seed)
-        self.bounds = action_bounds(statistics, config.decoder.action_dim)
+        self.unnorm_key, self.unnorm_statistics = select_statistics(statistics, unnorm_key)
+        self.bounds = action_bounds(self.unnorm_statistics, config.decoder.action_dim)
         self.compiler_options = gpu_compiler_options(gemms, graphs)
         self.closes_over_params = constants_are_hoisted()
         self._step_taking_params = jax.jit(self._pure_step, compiler_options=self.compiler_options)
@@ -286,6 +346,7 @@ class Policy:
 
     @classmethod
     def load(cls, bundle: str | Path, **kwargs) -> "Policy":
+        """An exported bundle or a converted CronusVLA directory; `kwargs` are the constructor's (`unnorm_key`)."""
         meta, params = store.load_converted(bundle)
         if meta["kind"] not in ("bundle", "cronus"):
             raise ValueError(f"{bundle} holds a converted {meta['kind']!r}; expected an exported bundle or a "
@@ -295,20 +356,27 @@ class Policy:
         return cls(CronusConfig.from_dict(meta["model"]), params, tokenizer, fmt, meta.get("statistics"), **kwargs)
 
     @classmethod
-    def from_workdir(cls, workdir: str | Path, **kwargs) -> "Policy":
-        """The latest checkpoint of a training workdir, as `export` would bundle it (params kept as stored)."""
+    def from_workdir(cls, workdir: str | Path, step: int | None = None, **kwargs) -> "Policy":
+        """The latest (or `step`'s) checkpoint of a training workdir, as `export` would bundle it (params kept as
+        stored); `kwargs` are the constructor's (`unnorm_key`)."""
         from cronus_jax.train import checkpoint
 
-        params, assets = checkpoint.restore_params(workdir)
+        params, assets = checkpoint.restore_params(workdir, step)
         tok_spec = assets.get("tokenizer", {"kind": "bytes"})
         return cls(CronusConfig.from_dict(assets["model"]), params, _tokenizer(tok_spec),
                    assets.get("prompt_format", "bytes"), assets.get("statistics"), **kwargs)
 
+    def new_episode(self, batch: int = 1) -> Episode:
+        """A history of `batch` rows with nothing in it."""
+        return Episode(act_init(batch, self.config, self.horizon, self.settings), None, 0)
+
     def reset(self, batch: int = 1) -> None:
-        self.batch = batch
-        self.state = act_init(batch, self.config, self.horizon, self.settings)
-        self.instructions: list[str] | None = None
-        self.steps = 0
+        self.episode = self.new_episode(batch)
+
+    @property
+    def state(self) -> ActState:
+        """The arrays of `step`'s episode."""
+        return self.episode.act
 
     def prompt(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         ids = [text.prompt_ids(i, self.tokenizer, self.prompt_format) for i in instructions]
@@ -335,22 +403,28 @@ class Policy:
 
     def step(self, image: np.ndarray, instruction: str | Sequence[str]) -> np.ndarray:
         """-> the action to execute now, (A,) for one image or (B, A) for a batch, unnormalised, with the
-        gripper in the dataset convention (1 = open)."""
+        gripper in the dataset convention (1 = open): `episode_step` on this policy's own episode."""
+        action, self.episode = self.episode_step(self.episode, image, instruction)
+        return action
+
+    def episode_step(self, episode: Episode, image: np.ndarray, instruction: str | Sequence[str]
+                     ) -> tuple[np.ndarray, Episode]:
+        """One control step of `episode` -> (the action, as `step` returns it, and the next episode), leaving
+        `episode` and the policy as they were, so that one policy steps many callers' histories (the server's
+        clients). A batch of another size starts a new episode; a changed instruction forgets its rows' history."""
         images = self.prepare(image)
         single = np.asarray(image).ndim == 3
-        instructions = [instruction] * len(images) if isinstance(instruction, str) else list(instruction)
+        instructions = (instruction,) * len(images) if isinstance(instruction, str) else tuple(instruction)
         if len(instructions) != len(images):
             raise ValueError(f"{len(images)} images but {len(instructions)} instructions; expected one each.")
-        if len(images) != self.batch:
-            self.reset(len(images))
-        if self.instructions is not None and instructions != self.instructions:
-            changed = jnp.asarray([a != b for a, b in zip(instructions, self.instructions)])
-            self.state = act_reset(self.state, changed, self.settings)
-        self.instructions = instructions
+        if len(images) != episode.batch:
+            episode = self.new_episode(len(images))
+        state = episode.act
+        if episode.instructions is not None and instructions != episode.instructions:
+            changed = jnp.asarray([a != b for a, b in zip(instructions, episode.instructions)])
+            state = act_reset(state, changed, self.settings)
         ids, mask = self.prompt(instructions)
-        rng = jax.random.fold_in(self.rng, self.steps)
-        action, self.state = self._step(self.state, jnp.asarray(images), jnp.asarray(ids),
-                                        jnp.asarray(mask), rng)
-        self.steps += 1
+        rng = jax.random.fold_in(self.rng, episode.steps)
+        action, state = self._step(state, jnp.asarray(images), jnp.asarray(ids), jnp.asarray(mask), rng)
         action = np.asarray(action)
-        return action[0] if single else action
+        return (action[0] if single else action), Episode(state, instructions, episode.steps + 1)

@@ -37,7 +37,10 @@ def test_bootstrap_intervals_cover_the_point_estimate_and_pair_trials():
 @pytest.mark.parametrize("flag, message", [("--stages=demos,fly", "--stages has fly"),
                                            ("--frames=1", "--frames=1 must be >= 2"),
                                            ("--demos=0", "--demos=0 must be >= 1"),
-                                           ("--backbone_lr_scale=-1", "--backbone_lr_scale=-1.0 must be >= 0")])
+                                           ("--backbone_lr_scale=-1", "--backbone_lr_scale=-1.0 must be >= 0"),
+                                           ("--image_size=100", "--image_size=100 must be 0"),
+                                           ("--snapshots=5000", r"--snapshots has \[5000\]"),
+                                           ("--snapshots=a", "--snapshots='a'")])
 def test_bad_arguments_are_one_sentence(flag, message, tmp_path):
     with pytest.raises(ConfigError, match=message):
         closed_loop.parse_args(["--out", str(tmp_path), flag])
@@ -59,7 +62,7 @@ def test_the_experiment_runs_end_to_end_and_resumes(tmp_path):
     out = tmp_path / "cl"
     first = _run(out, "--stages", "demos,pretrain")
     assert "pretrain done" in first and not (out / "multi_frame").exists()
-    second = _run(out)
+    second = _run(out, "--snapshots", "1")
     assert "pretrain: already trained (2 steps" in second  # taken from the first invocation, not trained again
     summary = json.loads((out / "summary.json").read_text())
     for name in ("multi_frame", "single_frame"):
@@ -68,6 +71,14 @@ def test_the_experiment_runs_end_to_end_and_resumes(tmp_path):
         assert len(row["ci95"]) == 2 and row["ci95"][0] <= row["clean_success"] <= row["ci95"][1]
         assert set(row["r_score"]) == {"full_occlusion@1:1"}
     assert summary["training"]["multi_frame"]["step"] == summary["training"]["single_frame"]["step"] == 2
+    # success against training steps: the kept snapshot and the last step, each on the clean trials
+    assert [r["step"] for r in summary["multi_frame"]["by_step"]] == [1, 2]
+    assert (out / "eval" / "multi_frame@1" / "trials.json").is_file()
+    # open-loop error on training and held-out demonstrations, for both policies
+    for name in ("multi_frame", "single_frame"):
+        for which in ("training", "held_out"):
+            row = summary["open_loop"][name][which]
+            assert np.isfinite(row["first_action_mae"]) and 0.0 <= row["first_gripper_agreement"] <= 1.0
     report = (out / "report.md").read_text()
     assert "| carrot_on_plate |" in report and "full_occlusion@1:1" in report
     assert (out / "success_by_setting.png").stat().st_size > 0 and list((out / "videos").glob("multi_frame_*.mp4"))

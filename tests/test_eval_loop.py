@@ -1,9 +1,11 @@
 """A trained policy in the rollout loop: equality with the serving Policy, chunked execution, history resets,
-identical disturbed frames for different policies, the gripper post-processing, and eval.py end to end."""
+identical disturbed frames for different policies, the gripper post-processing, and eval.py end to end, rerun
+from its record."""
 
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +18,7 @@ import pytest
 
 from cronus_jax import robustness
 from cronus_jax.evaluation import policy_loop
+from cronus_jax.evaluation.provenance import params_digest
 from cronus_jax.policy import InferenceSettings, Policy, gpu_compiler_options
 from cronus_jax.sim import rollout
 
@@ -219,8 +222,10 @@ def test_bad_inference_settings_are_refused():
 
 
 @pytest.mark.slow
-def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_path):
-    """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line."""
+def test_eval_cli_runs_the_benchmark_with_a_trained_workdir_and_reruns_it(tiny_workdir, tmp_path):
+    """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line, the
+    provenance record; then --rerun from its summary.json reproduces every trial, and stops on a record that
+    differs (one trial's actions, or the parameters)."""
     out = tmp_path / "or"
     relative = os.path.relpath(tiny_workdir, ROOT)  # as a user types it (orbax itself needs absolute paths)
     cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, "--benchmark", "simplerenv_or",
@@ -240,6 +245,43 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir(tiny_workdir, tmp_pa
     bad = subprocess.run(cmd[:2] + ["--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: --checkpoint=")
+
+    record = json.loads((out / "summary.json").read_text())["provenance"]
+    assert record["checkpoint"] == os.path.abspath(tiny_workdir) and record["suite"] == "widowx_bridge"
+    assert record["trial_ids"] == [t["trial_id"] for t in trials] and record["seed"] == 0
+    assert record["params_digest"] == params_digest(Policy.from_workdir(tiny_workdir).params)
+    assert record["flags"]["batch_size"] == 4 and record["flags"]["gemms"] == "cublaslt"
+    assert all(len(t["actions_digest"]) == 64 for t in trials) and trials[0]["actions_digest"] != trials[1][
+        "actions_digest"]
+    report = (out / "report.md").read_text()
+    assert "## Provenance" in report and record["params_digest"] in report and "R-Score 95% (bootstrap)" in report
+
+    def rerun(directory):
+        return subprocess.run([sys.executable, str(ROOT / "eval.py"), "--rerun", str(directory / "summary.json"),
+                               "--progress=false"], capture_output=True, text=True, timeout=600, cwd=ROOT,
+                              env={**os.environ, "JAX_PLATFORMS": "cpu"})
+
+    again = rerun(out)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"rerun of {out / 'summary.json'}: all 4 trials match the record" in again.stdout
+    other_weights = tmp_path / "other_weights"
+    shutil.copytree(out, other_weights)
+    (other_weights / "summary.json").write_text(json.dumps({"provenance": {**record, "params_digest": "0" * 64}}))
+    stopped = rerun(other_weights)
+    assert stopped.returncode == 2 and "trials in" not in stopped.stdout  # stopped before any rollout
+    assert stopped.stderr.strip().splitlines()[-1] == (
+        f"error: --rerun={other_weights / 'summary.json'}: the parameters of {record['checkpoint']} have digest "
+        f"{record['params_digest']}, the record's {'0' * 64}; expected the checkpoint the recorded evaluation ran.")
+    other_actions = tmp_path / "other_actions"
+    shutil.copytree(out, other_actions)
+    altered = [dict(t) for t in trials]
+    altered[1]["actions_digest"] = "f" * 64
+    (other_actions / "trials.json").write_text(json.dumps(altered))
+    differs = rerun(other_actions)
+    assert differs.returncode == 1
+    assert differs.stderr.strip().splitlines()[-1] == (
+        f"error: --rerun={other_actions / 'summary.json'}: trial {trials[1]['trial_id']} differs in actions_digest: "
+        f"{'f' * 64} in the record, {trials[1]['actions_digest']} now.")
 
 
 class FrameState(NamedTuple):

@@ -171,6 +171,8 @@ def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
     assert capsys.readouterr().err == "error: gemms='cublas'; expected one of xla, cublaslt.\n"
     assert main(["--bundle", str(bundle), "--graphs", "parallel"]) == 2
     assert capsys.readouterr().err == "error: graphs='parallel'; expected one of serial, concurrent.\n"
+    assert main(["--bundle", str(bundle), "--max_clients", "0"]) == 2
+    assert capsys.readouterr().err == "error: max_clients=0; expected at least 1.\n"
     assert main(["--bundle", str(bundle), "--attention", "flash"]) == 2
     assert capsys.readouterr().err == "error: attention='flash'; expected one of auto, xla, cudnn.\n"
     if jax.default_backend() != "gpu":  # cuDNN's attention would otherwise fail at compile, naming no flag

@@ -11,15 +11,18 @@ its instruction changes.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from cronus_jax import robustness
+from cronus_jax.data import DatasetError, oxe
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import ActState, Policy, act_init, act_reset, act_step, model_frames
+from cronus_jax.policy import ActState, Policy, act_init, act_reset, act_step, dataset_statistics, model_frames
 from cronus_jax.sim.rollout import BatchPolicy
+from cronus_jax.weights import store
 
 STICKY_REPEATS = 10  # Google robot: a gripper change is held for this many steps (SimplerEnv)
 DEFAULT_HORIZON = {"open_positive": 7, "relative": 2, "close_positive": 7}
@@ -132,21 +135,67 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
                        params=policy.params, compiler_options=policy.compiler_options)
 
 
-def load_policy(path: str, **kwargs) -> Policy:
-    """An exported bundle, a converted official checkpoint, or a training workdir -> Policy."""
-    from pathlib import Path
-
+def checkpoint_kind(path: str) -> str:
+    """"bundle" (config.json: an exported bundle or a converted checkpoint) or "workdir" (checkpoints/: a training
+    workdir) for `--checkpoint=path`; a ConfigError for anything else."""
     root = Path(path)
     if not root.exists():
         raise ConfigError(f"--checkpoint={path}: no such file or directory; expected an exported bundle, a "
                           "converted checkpoint or a training workdir.")
     if (root / "config.json").is_file():
-        return Policy.load(root, **kwargs)
+        return "bundle"
     if (root / "checkpoints").is_dir():
-        return Policy.from_workdir(root, **kwargs)
+        return "workdir"
     raise ConfigError(f"--checkpoint={path} holds neither config.json (a bundle or converted checkpoint) nor "
                       "checkpoints/ (a training workdir).")
 
 
-__all__ = ["GripperState", "LoopState", "gripper_command", "gripper_init",
-           "learned_policy", "load_policy", "prompt_table"]
+def load_policy(path: str, **kwargs) -> Policy:
+    """An exported bundle, a converted official checkpoint, or a training workdir -> Policy."""
+    if checkpoint_kind(path) == "bundle":
+        return Policy.load(Path(path), **kwargs)
+    return Policy.from_workdir(Path(path), **kwargs)
+
+
+def stored_statistics(path: str) -> dict | None:
+    """The statistics a checkpoint stores (`Policy`'s `statistics`), read without its parameters."""
+    if checkpoint_kind(path) == "bundle":
+        return store.read_meta(path).get("statistics")
+    import orbax.checkpoint as ocp
+
+    mgr = ocp.CheckpointManager(Path(path).absolute() / "checkpoints", item_names=("assets",),
+                                options=ocp.CheckpointManagerOptions(read_only=True))
+    step = mgr.latest_step()
+    if step is None:
+        raise ConfigError(f"--checkpoint={path} holds no checkpoint; expected a training workdir with a saved step.")
+    return mgr.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))["assets"].get("statistics")
+
+
+def mirrors(dataset: str, suite: str) -> bool:
+    """Whether a dataset's statistics are of the robot layout that `suite` mirrors (bridge for widowx_bridge)."""
+    try:
+        return oxe.standardization(dataset).layout == oxe.layout_for_suite(suite)
+    except DatasetError:  # a dataset of no registered layout mirrors no suite
+        return False
+
+
+def choose_unnorm_key(statistics: dict | None, suite: str, unnorm_key: str | None) -> tuple[str | None, str | None]:
+    """(the key to load the policy with, how it was chosen) for an evaluation on `suite`: `unnorm_key` where given
+    ("flag"); the only stored dataset ("only dataset"); among several, the one dataset `suite` mirrors ("suite");
+    (None, None) where none is stored. Several datasets of which not exactly one matches are a ConfigError that lists
+    them."""
+    if unnorm_key is not None:
+        return unnorm_key, "flag"
+    stored = dataset_statistics(statistics)
+    if len(stored) <= 1:
+        return next(iter(stored), None), "only dataset" if stored else None
+    matching = [name for name in sorted(stored) if mirrors(name, suite)]
+    if len(matching) == 1:
+        return matching[0], "suite"
+    raise ConfigError(f"--unnorm_key is not set and the checkpoint holds the statistics of {len(stored)} datasets "
+                      f"({', '.join(sorted(stored))}), {len(matching) or 'none'} of which the suite {suite} mirrors; "
+                      "expected --unnorm_key to name one of them.")
+
+
+__all__ = ["GripperState", "LoopState", "checkpoint_kind", "choose_unnorm_key", "gripper_command", "gripper_init",
+           "learned_policy", "load_policy", "mirrors", "prompt_table", "stored_statistics"]

@@ -3,12 +3,15 @@
 ``write_report(results, out_dir)`` writes
 
 * ``trials.json``: every :class:`TrialResult` (task, trial id, episode, setting, success, grasp and the
-  trial's seed and sampled disturbance parameters);
-* ``summary.json``: :func:`summary` plus, for SimplerEnv-OR, every score of ``benchmark_scores``;
+  trial's seed and sampled disturbance parameters), with its ``actions_digest`` when given;
+* ``summary.json``: :func:`summary`, every (setting, task) success rate with its 95% Wilson interval
+  (``task_success``), for SimplerEnv-OR every score of ``benchmark_scores`` with ``sr_ci95`` (Wilson) and
+  ``r_score_ci95`` (bootstrap over trials) beside each SR and R-Score, and the run's ``provenance`` when given;
 * ``report.md``: for SimplerEnv-OR the paper's tables: temporal (Constant, Cyclic, Sparse R-Score and
   SR, clean SR), spatial (Global, Local, Discrete, total average), success rate and R-Score by ratio
-  and spatial category, and the per-setting detail (SR by task, average, R-Score); then, for any
-  suite, success and grasp by task (by setting and task when there are several settings);
+  and spatial category, the per-setting detail (SR by task, average, R-Score) and every one of those SRs and
+  R-Scores with its 95% interval; then, for any suite, success (with its Wilson interval) and grasp by task
+  (by setting and task when there are several settings); then the provenance when given;
 * ``success_by_task.png`` (clean trials when there are any) and, for SimplerEnv-OR,
   ``sr_by_setting.png`` and ``r_score_by_setting.png``.
 
@@ -27,11 +30,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from cronus_jax.evaluation.intervals import r_score_interval, trial_count, wilson_interval
 from cronus_jax.robustness.schedules import CATEGORIES, DISTURBANCE_TYPES, RATIO_LABEL, RATIOS
 from cronus_jax.robustness.scores import TrialResult, benchmark_scores, task_rates
 
-__all__ = ["TrialResult", "is_benchmark", "headline_trials", "summary", "summary_line", "markdown_report",
-           "write_report", "plot_task_rates", "plot_benchmark", "write_video", "read_trials"]
+__all__ = ["TrialResult", "is_benchmark", "headline_trials", "summary", "summary_line", "task_success",
+           "scores_with_intervals", "markdown_report", "write_report", "plot_task_rates", "plot_benchmark",
+           "write_video", "read_trials"]
 
 DASH = "–"
 
@@ -83,6 +88,65 @@ def summary_line(results: Sequence[TrialResult]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------------
+# 95% intervals.
+
+def outcomes_by_setting(results: Sequence[TrialResult]) -> dict[Any, dict[str, np.ndarray]]:
+    """{setting: {task: bool successes in trial order}}, settings and tasks in order of appearance."""
+    cells: dict[Any, dict[str, list[bool]]] = {}
+    for r in results:
+        cells.setdefault(r.setting, {}).setdefault(r.task, []).append(bool(r.success))
+    return {s: {t: np.asarray(v, bool) for t, v in tasks.items()} for s, tasks in cells.items()}
+
+
+def _wilson_percent(rate_percent: float, trials: int) -> list[float]:
+    return [100 * bound for bound in wilson_interval(rate_percent / 100 * trials, trials)]
+
+
+def task_success(results: Sequence[TrialResult]) -> dict[str, dict[str, dict[str, Any]]]:
+    """{setting name: {task: {"success": rate (0-1), "ci95": its Wilson interval (0-1), "trials": n}}}."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for setting, tasks in outcomes_by_setting(_check_results(results)).items():
+        out[setting.name] = {task: {"success": float(s.mean()), "ci95": list(wilson_interval(int(s.sum()), len(s))),
+                                    "trials": len(s)} for task, s in tasks.items()}
+    return out
+
+
+def scores_with_intervals(results: Sequence[TrialResult]) -> dict[str, Any]:
+    """:func:`benchmark_scores` with ``sr_ci95`` (Wilson, over the group's trials) beside every SR and
+    ``r_score_ci95`` (percentile bootstrap, trials resampled within each setting's task) beside every R-Score,
+    in percent; a setting also gets ``per_task_ci95``. The Wilson interval of a mean over tasks (and settings)
+    is that rate's over all its trials: the pooled rate's interval when every task has as many trials."""
+    results = _check_results(results)
+    scores = benchmark_scores(results)
+    cells = outcomes_by_setting(results)
+    clean = next((tasks for s, tasks in cells.items() if s.is_clean), None)
+    clean_outcomes = list(clean.values()) if clean else None
+
+    def annotate(entry: dict[str, Any], select) -> None:
+        group = [list(tasks.values()) for s, tasks in cells.items() if not s.is_clean and select(s)]
+        entry["sr_ci95"] = _wilson_percent(entry["sr"], trial_count(group))
+        entry["r_score_ci95"] = (None if clean_outcomes is None or entry["r_score"] is None
+                                 else r_score_interval(clean_outcomes, group))
+
+    if clean:
+        scores["clean"]["sr_ci95"] = _wilson_percent(scores["clean"]["sr"], trial_count(clean_outcomes))
+        scores["clean"]["per_task_ci95"] = {t: _wilson_percent(100 * s.mean(), len(s)) for t, s in clean.items()}
+    for setting, tasks in cells.items():
+        if not setting.is_clean:
+            entry = scores["settings"][setting.name]
+            annotate(entry, lambda s, setting=setting: s == setting)
+            entry["per_task_ci95"] = {t: _wilson_percent(100 * s.mean(), len(s)) for t, s in tasks.items()}
+    for ratio, by_ratio in scores["by_ratio"].items():
+        for category, entry in by_ratio["categories"].items():
+            annotate(entry, lambda s, ratio=ratio, category=category: s.ratio == ratio and s.category == category)
+        annotate(by_ratio["avg"], lambda s, ratio=ratio: s.ratio == ratio)  # also the temporal entry: the same dict
+    for category, entry in scores["spatial"].items():
+        annotate(entry, lambda s, category=category: s.category == category)
+    annotate(scores["total"], lambda s: True)
+    return scores
+
+
+# ----------------------------------------------------------------------------------------------------
 # Markdown.
 
 def _pct(value: float | None) -> str:
@@ -95,17 +159,24 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
+def _interval(ci: Sequence[float] | None, scale: float = 1.0) -> str:
+    return DASH if ci is None else f"[{scale * ci[0]:.1f}, {scale * ci[1]:.1f}]"
+
+
 def task_table(results: Sequence[TrialResult]) -> str:
-    """Success and grasp (%) by task, or by setting and task when several settings were run."""
+    """Success and grasp (%) by task, or by setting and task when several settings were run, and the success
+    rate's 95% Wilson interval."""
     settings = list(dict.fromkeys(r.setting for r in results))
     by_setting = len(settings) > 1
     rows = []
     for setting in settings:
         for task, v in task_rates([r for r in results if r.setting == setting]).items():
             grasp = None if v["grasp"] is None else 100 * v["grasp"]
-            cells = [task, str(v["trials"]), _pct(100 * v["success"]), _pct(grasp)]
+            ci = wilson_interval(v["success"] * v["trials"], v["trials"])
+            cells = [task, str(v["trials"]), _pct(100 * v["success"]), _pct(grasp), _interval(ci, 100)]
             rows.append(([setting.name] if by_setting else []) + cells)
-    return _table((["setting"] if by_setting else []) + ["task", "trials", "success (%)", "grasp (%)"], rows)
+    header = ["task", "trials", "success (%)", "grasp (%)", "success 95% (Wilson)"]
+    return _table((["setting"] if by_setting else []) + header, rows)
 
 
 def _pair(group: dict[str, Any] | None) -> list[str]:
@@ -159,24 +230,68 @@ def settings_table(scores: dict[str, Any]) -> str:
     return _table(["disturbance", "category", "ratio"] + tasks + ["Avg.", "R-Score", "trials"], rows)
 
 
+def intervals_table(scores: dict[str, Any]) -> str:
+    """Every SR and R-Score of the SimplerEnv-OR tables (``scores_with_intervals``) with its 95% interval."""
+    def row(name: str, v: dict[str, Any], trials: str) -> list[str]:
+        r_score = v.get("r_score")
+        return [name, trials, _pct(v["sr"]), _interval(v["sr_ci95"]), _pct(r_score),
+                DASH if r_score is None else _interval(v["r_score_ci95"])]
+
+    def group(name: str, v: dict[str, Any]) -> list[str]:
+        return row(name, v, f"{v['settings']} setting{'' if v['settings'] == 1 else 's'}")
+
+    rows = [row("clean", scores["clean"], str(scores["clean"]["trials"]))] if scores["clean"] else []
+    rows += [row(name, v, str(v["trials"])) for name, v in scores["settings"].items()]
+    for ratio, entry in scores["by_ratio"].items():
+        rows += [group(f"{RATIO_LABEL[ratio]} {category}", v) for category, v in entry["categories"].items()]
+        rows.append(group(f"{RATIO_LABEL[ratio]} Avg.", entry["avg"]))
+    rows += [group(category, v) for category, v in scores["spatial"].items()]
+    rows.append(group("Total Avg.", scores["total"]))
+    return _table(["group", "trials", "SR", "SR 95% (Wilson)", "R-Score", "R-Score 95% (bootstrap)"], rows)
+
+
 def benchmark_sections(scores: dict[str, Any], model_name: str) -> list[str]:
-    """The SimplerEnv-OR part of the report, as Markdown lines."""
+    """The SimplerEnv-OR part of the report, as Markdown lines (``scores`` from ``scores_with_intervals``)."""
     return ["", "## SimplerEnv-OR: temporal dimension", "", temporal_table(scores, model_name),
             "", "## SimplerEnv-OR: spatial dimension", "", spatial_table(scores, model_name),
             "", "## Success rate by ratio and spatial category", "", by_ratio_table(scores, model_name, "sr"),
             "", "## R-Score by ratio and spatial category", "", by_ratio_table(scores, model_name, "r_score"),
             "", "## Every setting (SR % by task)", "", settings_table(scores),
             "", "SR is the mean over tasks; R-Score = 100 x SR / clean SR; groups average their settings. "
-            "\"-p\": only some of the category's types are run at that ratio, as the paper's Global-p."]
+            "\"-p\": only some of the category's types are run at that ratio, as the paper's Global-p.",
+            "", "## 95% intervals of every SR and R-Score", "", intervals_table(scores),
+            "", "SR: the Wilson score interval of the rate over all the group's trials. R-Score: the percentile "
+            "bootstrap (2000 draws) with trials resampled within each setting's task, clean and disturbed alike. "
+            "A setting's per-task SRs and their intervals are in the table below."]
 
 
-def markdown_report(results: Sequence[TrialResult], title: str = "Evaluation", model_name: str = "this model") -> str:
-    """The whole report: the SimplerEnv-OR tables (if any trial is disturbed), then success by task."""
+def _inline(value: Any) -> str:
+    return f"`{json.dumps(value, default=_json_default)}`" if isinstance(value, (dict, list)) else f"`{value}`"
+
+
+def provenance_section(record: dict[str, Any]) -> list[str]:
+    """The provenance record (``provenance.provenance_record``) as Markdown lines: one item per entry, the
+    trial ids folded away."""
+    lines = ["", "## Provenance", ""]
+    lines += [f"- {key}: {_inline(value)}" for key, value in record.items() if key != "trial_ids"]
+    ids = record.get("trial_ids") or []
+    if ids:
+        lines += ["", f"<details><summary>{len(ids)} trial ids</summary>", "", ", ".join(f"`{i}`" for i in ids),
+                  "", "</details>"]
+    return lines
+
+
+def markdown_report(results: Sequence[TrialResult], title: str = "Evaluation", model_name: str = "this model",
+                    provenance: dict[str, Any] | None = None) -> str:
+    """The whole report: the SimplerEnv-OR tables and intervals (if any trial is disturbed), then success by
+    task, then the provenance when given."""
     results = _check_results(results)
     parts = [f"# {title}", "", f"{len(results)} trials."]
     if is_benchmark(results):
-        parts += benchmark_sections(benchmark_scores(results), model_name)
+        parts += benchmark_sections(scores_with_intervals(results), model_name)
     parts += ["", "## Success by task", "", task_table(results)]
+    if provenance:
+        parts += provenance_section(provenance)
     return "\n".join(parts) + "\n"
 
 
@@ -268,20 +383,35 @@ def _jsonable_scores(scores: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(scores, default=_json_default))
 
 
+def trial_rows(results: Sequence[TrialResult], actions_digests: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """trials.json's rows: each result's dict, with its ``actions_digest`` where digests are given (one per result)."""
+    rows = [r.to_dict() for r in results]
+    if actions_digests is None:
+        return rows
+    if len(actions_digests) != len(rows):
+        raise ValueError(f"{len(actions_digests)} actions digests for {len(rows)} trials; expected one per trial.")
+    return [{**row, "actions_digest": digest} for row, digest in zip(rows, actions_digests)]
+
+
 def write_report(results: Sequence[TrialResult], out_dir: str | Path, title: str = "Evaluation",
-                 model_name: str = "this model", plots: bool = True) -> dict[str, Path]:
-    """Write trials.json, summary.json, report.md and the plots into ``out_dir``; returns their paths."""
+                 model_name: str = "this model", plots: bool = True, provenance: dict[str, Any] | None = None,
+                 actions_digests: Sequence[str] | None = None) -> dict[str, Path]:
+    """Write trials.json, summary.json, report.md and the plots into ``out_dir``; returns their paths.
+    ``provenance`` (``provenance.provenance_record``) goes into summary.json and report.md, ``actions_digests``
+    (one per result) into trials.json."""
     results = _check_results(results)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"trials": out_dir / "trials.json", "summary": out_dir / "summary.json", "markdown": out_dir / "report.md"}
-    _write_json(paths["trials"], [r.to_dict() for r in results])
-    payload: dict[str, Any] = {"summary": summary(results)}
+    _write_json(paths["trials"], trial_rows(results, actions_digests))
+    payload: dict[str, Any] = {"summary": summary(results), "task_success": task_success(results)}
     if is_benchmark(results):
-        scores = benchmark_scores(results)
+        scores = scores_with_intervals(results)
         payload["simplerenv_or"] = _jsonable_scores(scores)
+    if provenance:
+        payload["provenance"] = provenance
     _write_json(paths["summary"], payload)
-    paths["markdown"].write_text(markdown_report(results, title, model_name))
+    paths["markdown"].write_text(markdown_report(results, title, model_name, provenance))
     if plots:
         paths["success_by_task"] = plot_task_rates(results, out_dir / "success_by_task.png")
         if is_benchmark(results):

@@ -68,6 +68,16 @@ def trial_records(runs: list[dict], result: dict, seed: int, benchmark: bool = T
         for r, s, g in zip(runs, result["success"], result["grasp"])]
 
 
+def actions_digests(result: dict) -> list[str]:
+    """Per run of a `run_suite(..., keep_actions=True)` result, the `provenance.actions_digest` of the actions it
+    executed up to its end (its ``episode_steps``), the key to comparing two runs trial by trial."""
+    from cronus_jax.evaluation.provenance import actions_digest
+    from cronus_jax.sim.rollout import EXECUTED_ACTIONS
+
+    executed = zip(result[EXECUTED_ACTIONS], result["episode_steps"])
+    return [actions_digest(actions[:steps]) for actions, steps in executed]
+
+
 def write_videos(env: Any, runs: list[dict], filmed: list[int], frames: np.ndarray, out_dir: str, prefix: str = "",
                  video_format: str = "mp4") -> list[str]:
     """One video per filmed run in `out_dir`, from the frames its rollout recorded (filmed[i] -> frames[i]), named

@@ -37,8 +37,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from cronus_jax.evaluation.intervals import paired_difference, r_score_interval, wilson_interval
+
 STAGES = ("demos", "pretrain", "multi_frame", "single_frame", "evaluate", "report")
 POLICIES = ("multi_frame", "single_frame")
+CHECKPOINT_EVERY = 500
 DEFAULT_SETTINGS = "clean,full_occlusion:1:1,frame_dropping:1:1,partial_occlusion:1:1"
 
 
@@ -64,6 +67,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--trials_per_task", type=int, default=0, help="first N evaluation trials per task (0: all)")
     p.add_argument("--max_steps", type=int, default=0, help="cut episodes to this many steps (0: the suite's)")
     p.add_argument("--eval_batch", type=int, default=0, help="trials per compiled batch (0: 1 on CPU, all elsewhere)")
+    p.add_argument("--image_size", type=int, default=0,
+                   help="frame size of the renderer and the model, a multiple of 14 (0: the variant's)")
+    p.add_argument("--eval_crop", type=float, default=0.0,
+                   help="centre crop kept at evaluation (0: the training augmentation's crop area, so that "
+                        "evaluation frames have the scale the policy was trained on)")
+    p.add_argument("--snapshots", default="",
+                   help="comma list of stage-2 steps whose multi-frame checkpoints are kept and evaluated on the "
+                        "clean trials: the report's success against training steps")
     p.add_argument("--clip_denoised", action="store_true", help="clip DDIM's predicted clean chunk to [-1, 1]")
     p.add_argument("--videos", type=int, default=4, help="trials of the multi-frame policy filmed into videos/")
     p.add_argument("--seed", type=int, default=0)
@@ -89,6 +100,27 @@ def check_args(args: argparse.Namespace) -> None:
             raise ConfigError(f"--{name}={getattr(args, name)} must be >= 0.")
     if args.backbone_lr_scale < 0:
         raise ConfigError(f"--backbone_lr_scale={args.backbone_lr_scale} must be >= 0.")
+    if args.image_size < 0 or args.image_size % 14:
+        raise ConfigError(f"--image_size={args.image_size} must be 0 (the variant's) or a positive multiple of 14, "
+                          "the patch size.")
+    if not 0.0 <= args.eval_crop <= 1.0:
+        raise ConfigError(f"--eval_crop={args.eval_crop} must be in (0, 1], or 0 for the training crop's area.")
+    snapshot_steps(args)
+
+
+def snapshot_steps(args: argparse.Namespace) -> tuple[int, ...]:
+    """--snapshots as sorted steps, each below --post_train_steps."""
+    from cronus_jax.model.config import ConfigError
+
+    try:
+        steps = sorted({int(s) for s in args.snapshots.split(",") if s.strip()})
+    except ValueError:
+        raise ConfigError(f"--snapshots={args.snapshots!r}; expected a comma list of step numbers.") from None
+    bad = [s for s in steps if s <= 0 or s >= args.post_train_steps]
+    if bad:
+        raise ConfigError(f"--snapshots has {bad}; expected steps between 1 and --post_train_steps="
+                          f"{args.post_train_steps} (excluded).")
+    return tuple(steps)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -114,8 +146,11 @@ def stage_config(stage: str, args: argparse.Namespace, frames: int = 1) -> Any:
     config.seed = args.seed
     if args.lr:
         config.optim.lr = args.lr
+    if args.image_size:
+        config.model.siglip.image_size = config.model.dino.image_size = args.image_size
+        config.data.sim_image_size = args.image_size
     config.train.log_every = 50
-    config.train.checkpoint_every = 500
+    config.train.checkpoint_every = math.gcd(CHECKPOINT_EVERY, *snapshot_steps(args))  # saves at every snapshot
     config.train.keep_last = 1
     if stage == "pretrain":
         config.model.num_past_frames = 0
@@ -126,6 +161,9 @@ def stage_config(stage: str, args: argparse.Namespace, frames: int = 1) -> Any:
         config.init.checkpoint = str(Path(args.out) / "pretrain")
         config.init.parts = ("backbone",)  # the decoder starts fresh, as in the paper's post-training
         config.optim.lr_scales = f"backbone={args.backbone_lr_scale:g}"
+        snapshots = snapshot_steps(args)
+        if snapshots and stage == "multi_frame":
+            config.train.keep_every = math.gcd(*snapshots)  # orbax keeps every step divisible by it
     config.optim.warmup_steps = min(int(config.optim.warmup_steps), config.train.steps // 10)
     return config
 
@@ -177,78 +215,141 @@ def make_demos(args: argparse.Namespace) -> Path:
 # Evaluation
 
 
-def evaluate_policy(name: str, args: argparse.Namespace) -> Path:
-    """Run one trained policy over the sweep (kept if already there) -> its trials.json."""
+def eval_crop_area(args: argparse.Namespace) -> float:
+    """The centre crop evaluation keeps: --eval_crop, or the area of the training augmentation's random crop (the
+    scale the policy saw; OpenVLA's and Octo's rule), or the whole frame where training did not augment."""
+    from cronus_jax.data.resident import CROP_SCALE
+
+    if args.eval_crop:
+        return args.eval_crop
+    return CROP_SCALE if stage_config("multi_frame", args, args.frames).data.augment else 1.0
+
+
+def evaluate_policy(name: str, args: argparse.Namespace, step: int | None = None, settings_text: str | None = None
+                    ) -> Path:
+    """Run one trained policy (its latest checkpoint, or `step`'s) over the sweep of `settings_text` (default
+    --settings); kept if already there -> its trials.json."""
     from cronus_jax import robustness
     from cronus_jax.evaluation import policy_loop
+    from cronus_jax.evaluation.provenance import provenance_record
     from cronus_jax.evaluation.report import write_report
-    from cronus_jax.evaluation.sweep import pick_video_runs, plan_runs, trial_records, write_videos
+    from cronus_jax.evaluation.sweep import actions_digests, pick_video_runs, plan_runs, trial_records, write_videos
     from cronus_jax.policy import InferenceSettings
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import make_task
 
-    out = Path(args.out) / "eval" / name
+    out = Path(args.out) / "eval" / (name if step is None else f"{name}@{step}")
     if (out / "trials.json").is_file():
         return out / "trials.json"
-    policy = policy_loop.load_policy(str(Path(args.out) / name),
-                                     settings=InferenceSettings(clip_denoised=args.clip_denoised))
+    inference = InferenceSettings(clip_denoised=args.clip_denoised, crop_area=eval_crop_area(args))
+    at_step = {} if step is None else {"step": step}
+    policy = policy_loop.load_policy(str(Path(args.out) / name), settings=inference, **at_step)
     env = ManipulationEnv(make_task(args.suite), render_images=True, image_size=policy.config.image_size)
-    settings = robustness.parse_settings(args.settings)
+    settings = robustness.parse_settings(settings_text or args.settings)
     tasks = [t for t in args.tasks.split(",") if t] or None
     runs = plan_runs(env, settings, args.trials_per_task, tasks)
     trials = [robustness.Trial(r["task"], r["setting"], r["episode"]) for r in runs]
-    filmed = pick_video_runs(runs, args.videos) if name == "multi_frame" and args.videos else []
+    filmed = pick_video_runs(runs, args.videos) if name == "multi_frame" and step is None and args.videos else []
+    provenance = provenance_record(suite=args.suite, trial_ids=[t.id for t in trials], seed=args.seed,
+                                   flags={**experiment_flags(args), "policy": name, "step": step},
+                                   policy=policy, checkpoint=str(Path(args.out) / name),
+                                   unnorm_key_chosen_by="only dataset" if policy.unnorm_key else None)
     start = time.time()
     result = rollout.run_suite(
         env, policy_loop.learned_policy(policy, env), seed=args.seed,
         batch_size=args.eval_batch or rollout.default_batch_size(len(runs)),
         trial_ids=np.asarray([r["env_trial"] for r in runs]),
         extra={"disturbance": robustness.trial_configs(trials, args.seed)}, max_steps=args.max_steps or None,
-        record=("delivered",) if filmed else (), record_runs=np.asarray(filmed) if filmed else None)
+        record=("delivered",) if filmed else (), record_runs=np.asarray(filmed) if filmed else None,
+        keep_actions=True)
     log(f"evaluate {name}: {len(runs)} trials in {time.time() - start:.0f} s (compilation included)")
     write_report(trial_records(runs, result, args.seed), out, title=f"{name} on SimplerEnv-OR ({args.suite})",
-                 model_name=name)
+                 model_name=name, provenance=provenance, actions_digests=actions_digests(result))
     if filmed:
         write_videos(env, runs, filmed, result["delivered"], str(Path(args.out) / "videos"), f"{name}_")
     return out / "trials.json"
+
+
+HELD_OUT_SEED_OFFSET = 1000  # held-out demonstrations: other random trials than the training set's
+
+
+def held_out_demos(args: argparse.Namespace) -> Any:
+    """A tenth as many demonstrations as the training set (at least 2), on other random trials, as arrays."""
+    from cronus_jax.data import resident
+    from cronus_jax.model.config import CronusConfig
+
+    d = stage_config("pretrain", args).data
+    tasks = tuple(t for t in str(d.sim_tasks).split(",") if t)
+    arrays, name, _ = resident.ensure_demo_arrays(
+        d.dir, d.sim_suite, tasks, max(2, args.demos // 10), int(d.sim_image_size),
+        CronusConfig.from_dict(stage_config("pretrain", args).model).image_size,
+        args.seed + HELD_OUT_SEED_OFFSET, int(d.sim_max_steps), d.sim_trials, bool(d.sim_diverse))
+    return arrays, name
+
+
+def open_loop_error(name: str, args: argparse.Namespace, arrays: Any, dataset: str, rows: int = 256
+                    ) -> dict[str, float]:
+    """A trained policy's sampled chunks against the demonstrations' on `rows` of `arrays`' steps, in the actions
+    normalised by the policy's own statistics, with evaluation's crop and sampler: the mean absolute error of the
+    first action's motion dims and of the whole chunk's, and how often the first gripper command agrees."""
+    import jax
+    import jax.numpy as jnp
+
+    from cronus_jax.data import oxe, resident
+    from cronus_jax.evaluation import policy_loop
+    from cronus_jax.model import cronus
+    from cronus_jax.policy import InferenceSettings, model_frames
+
+    policy = policy_loop.load_policy(str(Path(args.out) / name), settings=InferenceSettings(
+        clip_denoised=args.clip_denoised, crop_area=eval_crop_area(args)))
+    config = policy.config
+    normalizer = resident.window_normalizer(policy.unnorm_statistics, oxe.standardization(dataset))
+    steps = np.random.default_rng(args.seed).choice(arrays.num_steps, min(rows, arrays.num_steps), replace=False)
+    w = resident.sample_windows(arrays, jnp.asarray(steps), config.num_frames, config.decoder.chunk_length,
+                                normalizer)
+    ids, mask = policy.prompt([arrays.instructions[int(i)] for i in np.asarray(w.instruction)])
+    b, m = w.images.shape[:2]
+    frames = model_frames(w.images.reshape((b * m,) + w.images.shape[2:]), config.image_size,
+                          policy.settings.crop_area).reshape((b, m, config.image_size, config.image_size, 3))
+    chunk = cronus.frame_features(policy.model, policy.params, frames, jnp.asarray(ids), jnp.asarray(mask, bool))
+    keys = jax.random.split(jax.random.key(args.seed), b)
+    sampled = cronus.sample_actions(policy.model, policy.params, chunk, keys,
+                                    **policy.settings.sample_kwargs(config))
+    error = np.abs(np.asarray(sampled, np.float32) - np.asarray(w.actions))
+    real = np.asarray(w.action_pad_mask)
+    opened = lambda g: g > 0.5  # noqa: E731 - the gripper's open state, as the WidowX command reads it
+    return {"first_action_mae": float(error[:, 0, :-1].mean()),
+            "chunk_mae": float(error[..., :-1][real].mean()),
+            "first_gripper_agreement": float(np.mean(opened(np.asarray(sampled)[:, 0, -1])
+                                                     == opened(np.asarray(w.actions)[:, 0, -1])))}
+
+
+def open_loop_errors(args: argparse.Namespace) -> Path:
+    """Each policy's open-loop error on its training demonstrations and on held-out ones -> eval/open_loop.json
+    (kept if there): a small error on both and a low success points to covariate shift in closed loop, a small
+    training and a large held-out error to overfitting, large errors on both to underfitting."""
+    from cronus_jax.data import resident
+
+    path = Path(args.out) / "eval" / "open_loop.json"
+    if path.is_file():
+        return path
+    train_arrays = resident.load_arrays(make_demos(args))
+    held_out, dataset = held_out_demos(args)
+    errors = {name: {"training": open_loop_error(name, args, train_arrays, dataset),
+                     "held_out": open_loop_error(name, args, held_out, dataset)} for name in POLICIES}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(errors, indent=1))
+    return path
 
 
 # ----------------------------------------------------------------------------------------------------
 # Statistics and the report
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
-    """The 95% Wilson score interval of a success rate (0-1)."""
-    if trials == 0:
-        return (0.0, 1.0)
-    p = successes / trials
-    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def r_score_interval(clean: np.ndarray, disturbed: np.ndarray, seed: int = 0, draws: int = 2000
-                     ) -> tuple[float, float] | None:
-    """95% percentile bootstrap of 100 * SR_disturbed / SR_clean, trials resampled within each setting."""
-    rng = np.random.default_rng(seed)
-    c = rng.choice(clean, (draws, len(clean))).mean(1)
-    d = rng.choice(disturbed, (draws, len(disturbed))).mean(1)
-    ok = c > 0
-    if ok.sum() < draws // 2:
-        return None
-    ratios = 100 * d[ok] / c[ok]
-    return (float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5)))
-
-
-def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0, draws: int = 2000) -> dict[str, float]:
-    """Mean success difference a - b over the same trials, with its 95% paired bootstrap interval."""
-    rng = np.random.default_rng(seed)
-    diff = a.astype(float) - b.astype(float)
-    idx = rng.integers(0, len(diff), (draws, len(diff)))
-    boot = diff[idx].mean(1)
-    ci95 = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
-    return {"difference": float(diff.mean()), "ci95": ci95}
+def experiment_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The arguments that decide the experiment's results (not where it writes, which stages, or its time limit)."""
+    return {k: v for k, v in vars(args).items() if k not in ("out", "stages", "time_limit_s")}
 
 
 def policy_summary(records: list) -> dict[str, Any]:
@@ -282,6 +383,41 @@ def _interval(ci: Sequence[float] | None, scale: float = 100) -> str:
     return "-" if ci is None else f"[{scale * ci[0]:.1f}, {scale * ci[1]:.1f}]"
 
 
+def success_by_step(args: argparse.Namespace, final: dict[str, Any]) -> list[dict[str, Any]]:
+    """The multi-frame policy's clean success at each --snapshots step and at the last step, with Wilson intervals."""
+    from cronus_jax.evaluation.report import read_trials
+
+    rows = []
+    for step in snapshot_steps(args):
+        clean = [r.success for r in read_trials(Path(args.out) / "eval" / f"multi_frame@{step}" / "trials.json")
+                 if r.setting.name == "clean"]
+        rows.append({"step": step, "clean_success": float(np.mean(clean)), "trials": len(clean),
+                     "ci95": list(wilson_interval(int(np.sum(clean)), len(clean)))})
+    rows.append({"step": args.post_train_steps, "clean_success": final["clean_success"], "trials": final["trials"],
+                 "ci95": final["ci95"]})
+    return rows
+
+
+def steps_table(rows: list[dict[str, Any]]) -> list[str]:
+    if len(rows) < 2:
+        return []
+    lines = ["", "## Success against training steps (multi-frame, clean)", "",
+             "| stage-2 step | clean success | trials |", "|---|---|---|"]
+    return lines + [f"| {r['step']} | {_pct(r['clean_success'])} {_interval(r['ci95'])} | {r['trials']} |" for r in rows]
+
+
+def open_loop_table(errors: dict[str, Any] | None) -> list[str]:
+    if not errors:
+        return []
+    lines = ["", "## Open-loop error on demonstrations (normalised actions)", "",
+             "| policy | demonstrations | first-action MAE | chunk MAE | first gripper agrees |", "|---|---|---|---|---|"]
+    for name, by_set in errors.items():
+        for which, e in by_set.items():
+            lines.append(f"| {name} | {which.replace('_', '-')} | {e['first_action_mae']:.3f} | {e['chunk_mae']:.3f} | "
+                         f"{_pct(e['first_gripper_agreement'])}% |")
+    return lines
+
+
 def report_markdown(summary: dict[str, Any], args: dict[str, Any]) -> str:
     m, s = summary["multi_frame"], summary["single_frame"]
     lines = [f"# Closed loop on {args['suite']}: multi-frame (M = {args['frames']}) against single-frame",
@@ -309,7 +445,10 @@ def report_markdown(summary: dict[str, Any], args: dict[str, Any]) -> str:
                      f"{'-' if rs is None else f'{rs:.1f}'} {_interval(s['r_score_ci95'].get(name), 1)} | {diff} |")
     p = summary["paired_clean_difference"]
     lines += ["", f"Paired clean difference (multi - single): {100 * p['difference']:+.1f} points, 95% interval "
-              f"{_interval(p['ci95'])}.", "", "## Training", "",
+              f"{_interval(p['ci95'])}."]
+    lines += steps_table(m.get("by_step", []))
+    lines += open_loop_table(summary.get("open_loop"))
+    lines += ["", "## Training", "",
               "| stage | steps | final loss |", "|---|---|---|"]
     for stage, row in summary["training"].items():
         lines.append(f"| {stage} | {row['step']} | {row['loss']:.4f} |")
@@ -354,9 +493,14 @@ def write_summary(args: argparse.Namespace) -> Path:
     summary["paired_clean_difference"] = paired_difference(a, b) if pairs else {"difference": 0.0, "ci95": [0.0, 0.0]}
     summary["training"] = {stage: {"step": int(last["step"]), "loss": float(last["loss"])}
                            for stage, last in ((s, last_logged(out / s)) for s in ("pretrain",) + POLICIES)}
-    meta = {k: v for k, v in vars(args).items() if k not in ("out", "stages", "time_limit_s")}
+    meta = experiment_flags(args)
     meta["command"] = " ".join(sys.argv[1:]) if sys.argv[1:] else f"--out {args.out}"
     summary["experiment"] = meta
+    summary["provenance"] = {name: json.loads((out / "eval" / name / "summary.json").read_text()).get("provenance")
+                             for name in POLICIES}  # each policy's record, as its evaluation wrote it
+    summary["multi_frame"]["by_step"] = success_by_step(args, summary["multi_frame"])
+    open_loop = out / "eval" / "open_loop.json"
+    summary["open_loop"] = json.loads(open_loop.read_text()) if open_loop.is_file() else None
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "report.md").write_text(report_markdown(summary, meta))
     plot_summary(summary, out / "success_by_setting.png")
@@ -414,6 +558,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif stage == "evaluate":
             for name in POLICIES:
                 evaluate_policy(name, args)
+            for step in snapshot_steps(args):
+                evaluate_policy("multi_frame", args, step, "clean")
+            log(f"open-loop errors: {open_loop_errors(args)}")
         else:
             log(f"report: {write_summary(args)}")
         log(f"{stage} done in {time.time() - start:.0f} s")

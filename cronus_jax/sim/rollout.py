@@ -113,6 +113,7 @@ def trial_keys(seed: int, trial_ids: jax.Array) -> jax.Array:
 
 
 POLICY_STREAM = 1  # folded into a trial's key for its policy's draws, apart from the env's reset draws
+EXECUTED_ACTIONS = "executed_actions"  # make_rollout's every-row actions under keep_actions
 
 
 def policy_step_keys(trial_key: jax.Array, t: jax.Array) -> jax.Array:
@@ -120,14 +121,16 @@ def policy_step_keys(trial_key: jax.Array, t: jax.Array) -> jax.Array:
     return jax.vmap(lambda k: jax.random.fold_in(jax.random.fold_in(k, POLICY_STREAM), t))(trial_key)
 
 
-def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: tuple[str, ...] = ()):
+def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: tuple[str, ...] = (),
+                 keep_actions: bool = False):
     """A jitted ``run(trials, seed) -> result`` for a batch of trials (a pytree of (B, ...) arrays).
 
     ``result`` holds per-trial ``success`` and ``grasp`` (bool (B,)) and, per step, the arrays named in
     ``record``: any of ``actions``, ``proprio``, ``placed``, ``grasped``, the camera names, and the names
     the policy's own ``record`` gives (a learned policy's ``delivered`` frames), as (R, steps, ...) for the
     batch rows ``rows`` (R,) int (default: all B, in order). Recording a few rows of a large batch films
-    them in the same rollout, without keeping every trial's frames.
+    them in the same rollout, without keeping every trial's frames. ``keep_actions`` adds
+    ``executed_actions`` (B, steps, 7): every row's actions as the env executed them, whatever ``rows``.
 
     The loop is a ``lax.while_loop`` that stops once every trial of the batch has reached its own episode
     length (at most ``steps``), so one compiled program serves 60- and 120-step trials without simulating
@@ -145,12 +148,13 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
             actions, ps = policy.step(params, ps, state, policy_step_keys(keys, t))
             out = {"actions": actions, **state.obs, "placed": state.info["placed"], "grasped": state.info["grasped"],
                    **(policy.record(ps) if policy.record else {})}
-            return actions, ps, {k: out[k][rows] for k in record}
+            kept = {EXECUTED_ACTIONS: actions} if keep_actions else {}
+            return actions, ps, {**{k: out[k][rows] for k in record}, **kept}
 
         ps = policy.init(b)
         # The buffers' shapes come from tracing the policy alone: tracing the physics and the renderer a second
         # time only for them took about 12 s of every rollout's lowering on the CPU.
-        shapes = jax.eval_shape(lambda: decide(state, ps, jnp.int32(0))[2]) if record else {}
+        shapes = jax.eval_shape(lambda: decide(state, ps, jnp.int32(0))[2]) if record or keep_actions else {}
         buffers = {k: jnp.zeros((steps,) + v.shape, v.dtype) for k, v in shapes.items()}
 
         def body(carry):
@@ -185,13 +189,15 @@ def make_rollout(env: ManipulationEnv, policy: BatchPolicy, steps: int, record: 
 def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_size: int | None = None,
               trial_ids: np.ndarray | None = None, record: tuple[str, ...] = (), progress: Callable | None = None,
               extra: dict | None = None, max_steps: int | None = None,
-              record_runs: np.ndarray | None = None) -> dict[str, np.ndarray]:
+              record_runs: np.ndarray | None = None, keep_actions: bool = False) -> dict[str, np.ndarray]:
     """Runs the suite's trials (all, or `trial_ids`, repeats allowed) in batches; returns per-trial numpy
-    arrays. `extra` adds per-run entries to each trial (a pytree of arrays with a leading axis aligned with
-    `trial_ids`, such as each run's ``"disturbance"``), which the policy reads from the env state.
+    arrays, ``episode_steps`` among them (the control steps each run executed). `extra` adds per-run entries to
+    each trial (a pytree of arrays with a leading axis aligned with `trial_ids`, such as each run's
+    ``"disturbance"``), which the policy reads from the env state.
     `max_steps` cuts every episode short (smoke runs); success counts only what happened before.
     The per-step arrays of `record` cover every run, or only the runs `record_runs` (indices into the
-    runs, in that order): a sweep films a few of its trials in the same rollout."""
+    runs, in that order): a sweep films a few of its trials in the same rollout. `keep_actions` adds every
+    run's ``executed_actions`` (N, steps, 7), zero past the run's ``episode_steps``."""
     ids = np.arange(env.num_trials) if trial_ids is None else np.asarray(trial_ids)
     steps = int(np.max(np.asarray(env.task.trials["episode_steps"])[ids]))
     steps = min(steps, max_steps) if max_steps else steps
@@ -200,7 +206,8 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
     if record_runs is not None and (len(filmed) == 0 or filmed.min() < 0 or filmed.max() >= len(ids)):
         raise ValueError(f"record_runs={filmed.tolist()}; expected indices of runs in [0, {len(ids)}).")
     slots = min(len(filmed), batch_size) if record else 0  # recorded rows per batch: one shape for all
-    rollout = make_rollout(env, policy, steps, record)
+    rollout = make_rollout(env, policy, steps, record, keep_actions)
+    per_run = ("success", "grasp") + ((EXECUTED_ACTIONS,) if keep_actions else ())
     chunks, recorded = [], {}
     for start in range(0, len(ids), batch_size):
         part = ids[start:start + batch_size]
@@ -213,7 +220,7 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
         here = [int(i) for i in filmed if start <= i < start + len(part)][:slots]
         film_rows = np.asarray([i - start for i in here] + [0] * (slots - len(here)))
         out = jax.device_get(rollout(trials, jnp.int32(seed), film_rows))
-        chunks.append({k: out[k][:len(part)] for k in ("success", "grasp")})
+        chunks.append({k: out[k][:len(part)] for k in per_run})
         for slot, run in enumerate(here):
             recorded[run] = {k: out[k][slot] for k in record}
         if progress is not None:
@@ -223,6 +230,7 @@ def run_suite(env: ManipulationEnv, policy: BatchPolicy, seed: int = 0, batch_si
         result[k] = np.stack([recorded[int(i)][k] for i in filmed])
     result["trial_id"] = ids
     result["task"] = np.asarray(env.task.trials["task"])[ids]
+    result["episode_steps"] = np.minimum(np.asarray(env.task.trials["episode_steps"])[ids], steps)
     return result
 
 
