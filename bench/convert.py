@@ -10,7 +10,6 @@ qwen05b), then times `python -m cronus_jax.weights.convert --from official:...` 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import statistics
 import subprocess
@@ -27,6 +26,9 @@ from cronus_jax.model.config import CronusConfig  # noqa: E402
 from cronus_jax.model.cronus import CronusVLA, abstract_params  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 from cronus_jax.weights import official, store  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import write_result  # noqa: E402
 
 
 def write_random_checkpoint(config: CronusConfig, path: Path) -> int:
@@ -74,7 +76,7 @@ def main() -> None:
     result = {"variant": args.variant, "parameters": count, "checkpoint_gb": round(pt.stat().st_size / 1e9, 2),
               "convert_s_median": round(statistics.median(convert_s), 1), "convert_s": [round(x, 1) for x in convert_s],
               "load_s_median": round(statistics.median(load_s), 1), "load_s": [round(x, 1) for x in load_s]}
-    print(json.dumps(result))
+    write_result(None, result)
     pt.unlink()
 
 

@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -33,7 +32,12 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import program_parameters, require_hoisted_constants, timed  # noqa: E402
+from report import print_table, write_result  # noqa: E402
 from spread import spread  # noqa: E402
+
+TABLE = [("variant", "variant", "8"), ("leaves", "weight_leaves", "7d"), ("as arguments ms", "arguments_ms", "16.3f"),
+         ("closed over ms", "closed_ms", "15.3f"), ("no weights ms", "no_weights_ms", "14.3f"),
+         ("saved ms", "saved_ms", "9.3f")]
 
 
 def zero_inference_params(variant: str):
@@ -75,18 +79,9 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     require_hoisted_constants(parser, "bench/dispatch.py")
-    device = jax.devices()[0]
     rows = [dispatch_row(variant, args.iters, args.groups) for variant in args.variants]
-    print(f"\n{'variant':8} {'leaves':>7} {'as arguments ms':>16} {'closed over ms':>15} {'no weights ms':>14} "
-          f"{'saved ms':>9}")
-    for r in rows:
-        print(f"{r['variant']:8} {r['weight_leaves']:7d} {r['arguments_ms']:16.3f} {r['closed_ms']:15.3f} "
-              f"{r['no_weights_ms']:14.3f} {r['saved_ms']:9.3f}")
-    result = {"device": device.device_kind, "jax": jax.__version__, "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
-
+    print_table(rows, TABLE)
+    write_result(args.out, {"rows": rows})
 
 if __name__ == "__main__":
     main()

@@ -23,11 +23,14 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from inference import random_params  # noqa: E402
-from sim import finish, reading_expert, time_rollout  # noqa: E402
+from report import print_table, write_result  # noqa: E402
+from sim import reading_expert, time_rollout  # noqa: E402
 
 from cronus_jax.model.layers import ATTENTION_CHOICES  # noqa: E402
 
 TRIAL_STEPS = 60
+TABLE = [("policy", "policy", "8"), ("batch", "batch", "6d"), ("env steps/s", "env_steps_per_s", "12.1f"),
+         ("trials/min", "trials_per_min", "11.2f"), ("first call s", "first_call_s", "13.1f")]
 
 
 def learned(env, variant: str, attention: str):
@@ -86,11 +89,8 @@ def main() -> None:
             row["trials_per_min"] = 60 * row["env_steps_per_s"] / TRIAL_STEPS
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n{'policy':8} {'batch':>6} {'env steps/s':>12} {'trials/min':>11} {'first call s':>13}")
-    for r in rows:
-        print(f"{r['policy']:8} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['trials_per_min']:11.2f} "
-              f"{r['first_call_s']:13.1f}")
-    finish(rows, a.out)
+    print_table(rows, TABLE)
+    write_result(a.out, {"rows": rows})
 
 
 if __name__ == "__main__":

@@ -55,6 +55,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations, parse_computations  # noqa: E402
 from inference import LAYOUTS, PROMPT_TOKENS, add_split_rows_argument, compiled_memory_gib, control_step  # noqa: E402
 from profile_trace import operations_by_part  # noqa: E402
+from report import print_table, write_result  # noqa: E402
 from train_step import bench_config, synthetic_batch  # noqa: E402
 
 # An H100 SXM5 80 GB (compute capability 9.0): the properties XLA's GPU compiler reads to choose fusions,
@@ -148,12 +149,18 @@ def compile_training_config(config, device: jax.Device):
     return s.step_fn.trace(state, data).lower().compile({"xla_gpu_enable_triton_gemm": False})
 
 
-def write_result(rows: list[dict], device: jax.Device, out: str | None) -> None:
-    """The whole result as one JSON object: the last line printed, and `out`'s contents where given."""
-    result = {"target": device.device_kind, "jax": jax.__version__, "rows": rows}
-    if out:
-        Path(out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+# Each model part's device operations, the last columns of both tables.
+PART_COLUMNS = [(part, lambda r, part=part: r["operations_by_part"].get(part, 0), "9d")
+                for part in ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")]
+INFERENCE_TABLE = [("variant", "variant", "8"), ("batch", "batch", "5d"), ("dit", "dit_kernels", ">6"),
+                   ("attention", "attention", ">9"), ("gemms", "gemms", ">8"), ("graphs", "graphs", ">10"),
+                   ("dots", "dots", ">8"), ("layout", "layout", ">9"), ("peak GiB", "peak_memory_gib", "8.2f"),
+                   ("copied GiB", lambda r: r["argument_concatenations"]["gib"], "10.2f"),
+                   ("operations", "operations", "10d"), *PART_COLUMNS]
+TRAINING_TABLE = [("variant", "variant", "8"), ("stage", "stage", ">10"), ("batch", "per_device_batch", "5d"),
+                  ("layers", "layers", ">8"), ("remat", lambda r: r["remat"][:16], ">16"),
+                  ("attention", "attention", ">9"), ("peak GiB", "peak_memory_gib", "8.2f"),
+                  ("operations", "operations", "10d"), *PART_COLUMNS]
 
 
 def planned_memory(compiled) -> dict:
@@ -248,16 +255,9 @@ def main() -> None:
                     name = f"{variant}_b{batch}_{kernels}_{attention}_{gemms}_{graphs}_{dots}_{layout}.hlo"
                     (Path(args.save_hlo) / name).write_text(hlo_text)
                 print(json.dumps(rows[-1]), flush=True)
-    parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
-    print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations per step")
-    print(f"{'variant':8} {'batch':>5} {'dit':>6} {'attention':>9} {'gemms':>8} {'graphs':>10} {'dots':>8} "
-          f"{'layout':>9} {'peak GiB':>8} {'copied GiB':>10} {'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
-    for r in rows:
-        print(f"{r['variant']:8} {r['batch']:5d} {r['dit_kernels']:>6} {r['attention']:>9} {r['gemms']:>8} "
-              f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} {r['peak_memory_gib']:8.2f} "
-              f"{r['argument_concatenations']['gib']:10.2f} {r['operations']:10d} "
-              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
-    write_result(rows, device, args.out)
+    print_table(rows, INFERENCE_TABLE,
+                f"compiled for {device.device_kind}, no GPU attached; device operations per step")
+    write_result(args.out, {"target": device.device_kind, "rows": rows})
 
 
 def train_rows(args, device: jax.Device) -> None:
@@ -276,16 +276,9 @@ def train_rows(args, device: jax.Device) -> None:
             name = f"{variant}_{args.stage}_b{batch}_{layers}_{remat}_{attention}.hlo"
             (Path(args.save_hlo) / name).write_text(hlo_text)
         print(json.dumps(rows[-1]), flush=True)
-    parts = ("dino", "siglip", "projector", "llm", "modulator", "dit", "other")
-    print(f"\ncompiled for {device.device_kind}, no GPU attached; device operations and planned peak memory per "
-          "training step")
-    print(f"{'variant':8} {'stage':>10} {'batch':>5} {'layers':>8} {'remat':>16} {'attention':>9} {'peak GiB':>8} "
-          f"{'operations':>10} " + " ".join(f"{p:>9}" for p in parts))
-    for r in rows:
-        print(f"{r['variant']:8} {r['stage']:>10} {r['per_device_batch']:5d} {r['layers']:>8} {r['remat'][:16]:>16} "
-              f"{r['attention']:>9} {r['peak_memory_gib']:8.2f} {r['operations']:10d} "
-              + " ".join(f"{r['operations_by_part'].get(p, 0):9d}" for p in parts))
-    write_result(rows, device, args.out)
+    print_table(rows, TRAINING_TABLE, f"compiled for {device.device_kind}, no GPU attached; device operations and "
+                "planned peak memory per training step")
+    write_result(args.out, {"target": device.device_kind, "rows": rows})
 
 
 if __name__ == "__main__":

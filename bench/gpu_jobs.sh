@@ -36,7 +36,7 @@ job sim_render  290 "" "bench/sim.py --batches 64,256,1024 --steps 10 --repeats 
 job train_post  500 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 16 32 --out {out}"
 # Unrolled against scanned at batch 8, the one batch both were compiled for an H100 on the CPU: 9,787 against 14,982
 # kernels (BENCHMARKS.md, Training).
-job train_post8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
+job train_post_b8 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage post_train --batches 8 --profile 2 \
 --out {out}"
 # Unrolled, no remat, at the largest batch an H100 holds: bench/gpu_compile.py --train planned 61.0 and 62.6 GiB
 # peaks at 32 and 48 (77.2 at 64), more than the 75% of the card JAX takes by default (the training jobs take 95%).
@@ -91,17 +91,17 @@ job train_cudnn_parts 300 "$no_autotune --xla_gpu_enable_command_buffer=" "bench
 --stage post_train --batches 64 --attention cudnn --profile 2 --out {out}"
 # XLA's own choices for the step (its DiT, attention and GEMMs), the baseline of the lever jobs below.
 job inf_base    110 "" "bench/inference.py --variants qwen05b --batches 1 --parts --profile 5 --out {out}"
-# inf_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers (CUDA graphs)
-# take.
-job inf_graphs  180 "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --dit-kernels pallas \
+# inf_pallas_cudnn_cublaslt's three kernel levers, with DDIM unrolled into straight-line code that command buffers
+# (CUDA graphs) take.
+job inf_unrolled_graphs 180 "$graphs" "bench/inference.py --variants qwen05b --batches 1 --unroll-ddim --dit-kernels pallas \
 --attention cudnn --gemms cublaslt --parts --profile 5 --out {out}"
 job inf_cudnn   110 "" "bench/inference.py --variants qwen05b --batches 1 --attention cudnn --parts --profile 5 --out {out}"
 # Each DiT attention as one Pallas (Triton) kernel instead of XLA's five or six (the sampler's 10 DDIM steps).
 job inf_pallas  180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --parts --profile 5 --out {out}"
 # The fewest kernels compiled for an H100 (bench/gpu_compile.py: 2,886 against inf_base's 3,930): both levers.
-job inf_fused   180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
+job inf_pallas_cudnn 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn --parts --profile 5 --out {out}"
 # And every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options): 2,348 kernels compiled for an H100.
-job inf_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn \
+job inf_pallas_cudnn_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels pallas --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions as XLA's fused products and sums over 24 padded tokens (`--dit-kernels reduce`): 2,780 kernels
 # compiled for an H100 against inf_base's 3,870; with the cuDNN backbone and cuBLASLt GEMMs besides, the fewest.
@@ -139,21 +139,21 @@ job train_pre_autotune 400 "--xla_gpu_enable_triton_gemm=false" "bench/train_ste
 # Stage 1 the same way: batch 96 plans 64.7 GiB (no remat: 48 plans 62.1).
 job train_pre_remat_fit 400 "$no_autotune" "bench/train_step.py --variant qwen05b --stage pretrain --batches 96 \
 --remat --remat-policy dots_with_no_batch_dims_saveable --out {out}"
-job inf_reduce_lt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
+job inf_reduce_cudnn_cublaslt 180 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --parts --profile 5 --out {out}"
 # The DiT's attentions four ways side by side in one process, on the same weights: XLA's matmuls and the "reduce"
 # fusion, each with Triton and cuBLASLt GEMMs.
-job inf_dit_ab  300 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce --gemms xla cublaslt \
+job inf_dit_gemms_ab 300 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels xla reduce --gemms xla cublaslt \
 --out {out}"
 # The fewest-kernel step with its CUDA graphs serial (XLA's default) and concurrent (`--graphs`: independent
 # kernels, such as DINOv2's and SigLIP's, may run at once), one process, same weights.
 job inf_graphs_ab 240 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --graphs serial concurrent --out {out}"
 # llama7b with each DiT attention, one process: 3,998 against 2,908 kernels compiled for an H100.
-job inf_llama_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels xla reduce --out {out}"
+job inf_llama_dit_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels xla reduce --out {out}"
 # llama7b's fewest-kernel step, CUDA graphs serial and concurrent: 2,382 kernels compiled for an H100 (4,290 ran on
 # the H200 with XLA's DiT, attention and GEMMs).
-job inf_llama_lt 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
+job inf_llama_graphs_ab 300 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --graphs serial concurrent --out {out}"
 # XLA's dot merger copies the weights it joins every step (3.0 GiB written a llama7b step, 0.46 GiB qwen05b:
 # bench/gpu_compile.py's argument_concatenations); `--dots separate`, the default, keeps the matmuls
@@ -164,10 +164,10 @@ job inf_dots_ab 420 "" "bench/inference.py --variants llama7b qwen05b --batches 
 # joined once at load, DINOv2's layer scales folded in) against the stored layout, each with XLA's dot merger off and
 # on (on, it joins the stored q/k/v again by copying the weights every step): four programs of qwen05b's
 # fewest-kernel step, one process, one set of weights ...
-job inf_qwen_levers 230 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
+job inf_qwen_layout_dots 230 "" "bench/inference.py --variants qwen05b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --layout inference stored --dots separate merged --out {out}"
 # ... and llama7b's, whose merged q/k/v copies were 3.0 GiB a step.
-job inf_llama_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
+job inf_llama_layout_dots 330 "" "bench/inference.py --variants llama7b --batches 1 --dit-kernels reduce --attention cudnn \
 --gemms cublaslt --layout inference stored --dots separate merged --out {out}"
 # Policy's defaults (auto attention: cuDNN's on the GPU; the "auto" DiT: Pallas's on the GPU) at batches 1, 8 and
 # 64; run `inf_batches torch_inf` in one call for the PyTorch rows beside them.

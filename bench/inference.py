@@ -49,6 +49,7 @@ from cronus_jax.model.presets import model_preset  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hlo_launches import executed_operations, parse_computations  # noqa: E402
 from profile_trace import PROFILE_HELP, operations_by_part, profile_fields, steps_argument  # noqa: E402
+from report import gib, jax_environment, print_table, write_result  # noqa: E402
 from spread import spread  # noqa: E402
 
 # The parameters as Policy runs them (`cronus.inference_params`: the LLM's q/k/v and gate/up joined, DINOv2's layer
@@ -118,10 +119,6 @@ def compiled_memory_gib(memory) -> float | None:
         return None
     held = memory.argument_size_in_bytes + memory.output_size_in_bytes + memory.temp_size_in_bytes
     return (held - memory.alias_size_in_bytes) / 2**30
-
-
-def gib(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.2f}"
 
 
 # Leaves up to this size are drawn on the host: norms and biases come in many distinct shapes, and on the
@@ -367,6 +364,15 @@ def add_split_rows_argument(parser: argparse.ArgumentParser) -> None:
                              "weight's columns (default: never)")
 
 
+TABLE = [("variant", "variant", "8"), ("batch", "batch", "5d"), ("attention", "attention", ">9"),
+         ("dit", "dit_kernels", ">6"), ("gemms", "gemms", ">8"), ("graphs", "graphs", ">10"), ("dots", "dots", ">8"),
+         ("layout", "layout", ">9"), ("median ms", "median_ms", "10.2f"), ("steps/s", "steps_per_s", "9.1f"),
+         ("floor ms (bytes|flops)", lambda r: f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f}", ">24"),
+         ("peak GiB", lambda r: gib(r["peak_memory_gib"]), ">9"), ("operations", "operations", "10d"),
+         ("us/op", "us_per_operation", "6.1f"), ("args ms", "argument_ms", "7.3f"),
+         ("closed ms", lambda r: r.get("closed_median_ms", float("nan")), "9.2f")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variants", "--config", nargs="+", default=["qwen05b", "llama7b"])
@@ -402,8 +408,7 @@ def main() -> None:
     if args.closed_params:
         require_hoisted_constants(parser, "--closed-params")
     ceilings = device_ceilings()
-    device = jax.devices()[0]
-    print(json.dumps({"device": device.device_kind, "jax": jax.__version__, **ceilings}), flush=True)
+    print(json.dumps({**jax_environment(), **ceilings}), flush=True)
     rows = []
     for variant in args.variants:
         choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs, args.dots,
@@ -413,21 +418,8 @@ def main() -> None:
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]
-    print(f"\n{'variant':8} {'batch':>5} {'attention':>9} {'dit':>6} {'gemms':>8} {'graphs':>10} {'dots':>8} "
-          f"{'layout':>9} {'median ms':>10} "
-          f"{'steps/s':>9} {'floor ms (bytes|flops)':>24} {'peak GiB':>9} {'operations':>10} {'us/op':>6} "
-          f"{'args ms':>7} {'closed ms':>9}")
-    for r in rows:
-        print(f"{r['variant']:8} {r['batch']:5d} {r['attention']:>9} {r['dit_kernels']:>6} {r['gemms']:>8} "
-              f"{r['graphs']:>10} {r['dots']:>8} {r['layout']:>9} "
-              f"{r['median_ms']:10.2f} {r['steps_per_s']:9.1f} "
-              f"{r['floor_ms_bytes']:11.2f} | {r['floor_ms_flops']:9.2f} {gib(r['peak_memory_gib']):>9} "
-              f"{r['operations']:10d} {r['us_per_operation']:6.1f} {r['argument_ms']:7.3f} "
-              f"{r.get('closed_median_ms', float('nan')):9.2f}")
-    result = {"device": device.device_kind, "jax": jax.__version__, "ceilings": ceilings, "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    print_table(rows, TABLE)
+    write_result(args.out, {"ceilings": ceilings, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ The last line printed is the whole result as one JSON object.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections import Counter
@@ -30,6 +29,7 @@ from jax.extend import core as jax_core
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import write_result  # noqa: E402
 from train_step import abstract_step, analytic_train_flops, bench_config  # noqa: E402
 
 from cronus_jax.model.layers import REMAT_POLICIES  # noqa: E402
@@ -113,7 +113,6 @@ def main() -> None:
               for (d, a, b), f in by_shape.most_common() if d != ("bfloat16", "bfloat16")][:args.top]
     result = {"variant": args.variant, "stage": args.stage, "per_device_batch": args.batch,
               "scan_layers": args.scan_layers, "precision": args.precision, "remat_policy": args.remat_policy,
-              "jax": jax.__version__,
               "matmul_flops": total, "bf16_share": bf16 / total, "analytic_flops": analytic,
               "analytic_over_counted": analytic / total, "while_loops": while_loops,
               "by_dtype": [{"dtypes": list(d), "flops": f} for d, f in by_dtype.most_common()],
@@ -125,9 +124,7 @@ def main() -> None:
         print(f"  {d[0]:>9} x {d[1]:<9} {f / 1e12:9.3f} TFLOP {f / total:7.1%}")
     for o in others:
         print(f"  not bf16: {o['dtypes']} {o['lhs']} x {o['rhs']}: {o['flops'] / 1e9:.1f} GFLOP")
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result))
+    write_result(args.out, result)
 
 
 if __name__ == "__main__":

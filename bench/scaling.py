@@ -35,7 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import device_ceilings, gib, random_params, timed  # noqa: E402
+from inference import device_ceilings, random_params, timed  # noqa: E402
+from report import gib, jax_environment, print_table, write_result  # noqa: E402
 from train_step import analytic_train_flops, synthetic_batch  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
@@ -150,6 +151,13 @@ def check_equality_and_checkpoint(runs: Runs, n: int, global_batch: int, steps: 
     return result
 
 
+TABLE = [("devices", "devices", "7d"), ("mesh", lambda r: f"{r['mesh']['data']:>3}x{r['mesh']['fsdp']:<3}", ">7"),
+         ("global", "global_batch", "6d"), ("median s", "median_s", "9.4f"), ("samples/s", "samples_per_s", "10.1f"),
+         ("MFU", "mfu_measured_peak", "6.1%"),
+         ("scaling", lambda r: "n/a" if r["scaling_efficiency"] is None else f"{r['scaling_efficiency']:.1%}", ">8"),
+         ("peak GiB/dev", lambda r: gib(r["peak_memory_per_device_gib"]), ">12")]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", "--config", default="qwen05b", help="model preset (tiny, qwen05b, llama7b)")
@@ -176,8 +184,8 @@ def main() -> None:
         sys.exit(f"--devices={args.devices!r} with {available} devices here and --per_device_batch="
                  f"{args.per_device_batch}: expected at least one size in [1, {available}] and a batch >= 1.")
     ceilings = device_ceilings()
-    meta = {"device": jax.devices()[0].device_kind, "device_count": available, "jax": jax.__version__, **ceilings}
-    print(json.dumps(meta), flush=True)
+    meta = {"device_count": available, **ceilings}
+    print(json.dumps({**jax_environment(), **meta}), flush=True)
     runs = Runs(args.variant, args.fsdp)
     rows = []
     for n in sizes:
@@ -197,21 +205,12 @@ def main() -> None:
             check_batch = args.check_batch or -(-args.per_device_batch // n) * n
             check = check_equality_and_checkpoint(runs, n, check_batch, args.check_steps, workdir)
         print(json.dumps(check), flush=True)
-    print(f"\n{'devices':>7} {'mesh':>7} {'global':>6} {'median s':>9} {'samples/s':>10} {'MFU':>6} "
-          f"{'scaling':>8} {'peak GiB/dev':>12}")
-    for r in rows:
-        eff = "n/a" if r["scaling_efficiency"] is None else f"{r['scaling_efficiency']:.1%}"
-        print(f"{r['devices']:7d} {r['mesh']['data']:>3}x{r['mesh']['fsdp']:<3} {r['global_batch']:6d} "
-              f"{r['median_s']:9.4f} {r['samples_per_s']:10.1f} {r['mfu_measured_peak']:6.1%} {eff:>8} "
-              f"{gib(r['peak_memory_per_device_gib']):>12}")
+    print_table(rows, TABLE)
     if check:
         print(f"check on {check['devices']} devices vs 1, global batch {check['global_batch']}: loss max rel diff "
               f"{check['loss_max_rel_diff']:.2e}, params max abs diff {check['params_max_abs_diff']:.2e}; "
               f"checkpoint {check['devices']} -> 1 device: max abs diff {check['restore_max_abs_diff']:.2e}")
-    result = {**meta, "variant": args.variant, "rows": rows, "check": check}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    write_result(args.out, {**meta, "variant": args.variant, "rows": rows, "check": check})
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import re
 import sys
 import time
@@ -23,6 +22,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from report import print_table, write_result
+
+TABLE = [("render", lambda r: str(r["render"]), "6"), ("batch", "batch", "6d"),
+         ("env steps/s", "env_steps_per_s", "12.1f"), ("physics steps/s", "physics_steps_per_s", "16.1f"),
+         ("first call s", "first_call_s", "13.1f")]
 
 
 def reading_frames(policy, env, disturb: bool = False):
@@ -99,16 +104,6 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
             "physics_steps_per_s": batch * steps * env.task.robot.substeps / median}
 
 
-def finish(rows: list[dict], out: str | None) -> None:
-    """Prints the whole result as the last line, and writes it to `out` when given."""
-    result = {"meta": {"device": str(jax.devices()[0].device_kind), "platform": jax.default_backend(),
-                       "jax": jax.__version__, "python": platform.python_version()}, "rows": rows}
-    print(json.dumps(result))
-    if out:
-        with open(out, "w") as f:
-            json.dump(result, f, indent=1)
-
-
 def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int) -> dict:
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
@@ -137,11 +132,8 @@ def main() -> None:
             row = measure(b, render_images, a.steps, a.repeats, a.image_size)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n{'render':6} {'batch':>6} {'env steps/s':>12} {'physics steps/s':>16} {'first call s':>13}")
-    for r in rows:
-        print(f"{str(r['render']):6} {r['batch']:6d} {r['env_steps_per_s']:12.1f} {r['physics_steps_per_s']:16.1f} "
-              f"{r['first_call_s']:13.1f}")
-    finish(rows, a.out)
+    print_table(rows, TABLE)
+    write_result(a.out, {"rows": rows})
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import functools
 import gc
 import json
 import math
+import platform
 import statistics
 import sys
 import time
@@ -46,6 +47,7 @@ from cronus_jax.model.diffusion import beta_schedule, respaced_timesteps  # noqa
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import gib, print_table, write_result  # noqa: E402
 from spread import spread  # noqa: E402
 from sweep import is_out_of_memory  # noqa: E402
 
@@ -512,23 +514,28 @@ def matmul_rate(device) -> float:
     return 2 * size**3 / statistics.median(per_call)
 
 
-def print_table(rows: list[dict]) -> None:
-    def gib(value):  # peak memory is None on CPU
-        return "n/a" if value is None else f"{value:.2f}"
+def _by_kind(train, inference):
+    """A cell of a training row (seconds, samples/s) or of an inference row (milliseconds, steps/s); an error row's
+    is empty."""
+    return lambda r: "" if "error" in r else (train if "per_device_batch" in r else inference)(r)
 
-    print(f"\n{'variant':8} {'mode':8} {'batch':>5} {'median':>10} {'p10':>9} {'p90':>9} {'per s':>9} {'MFU':>6} "
-          f"{'peak GiB':>9}")
-    for r in rows:
-        train = "per_device_batch" in r
-        head = f"{r['variant']:8} {r['mode']:8} {r.get('batch', r.get('per_device_batch')):5d}"
-        if "error" in r:
-            print(f"{head} {r['error']}: {r['message'][:80]}")
-        elif train:  # seconds, samples/s
-            print(f"{head} {r['median_s']:9.3f}s {r['p10_s']:8.3f}s {r['p90_s']:8.3f}s {r['samples_per_s']:9.1f} "
-                  f"{r['mfu_measured_peak']:6.1%} {gib(r['peak_memory_gib']):>9}")
-        else:  # milliseconds, steps/s
-            print(f"{head} {r['median_ms']:8.2f}ms {r['p10_ms']:7.2f}ms {r['p90_ms']:7.2f}ms {r['steps_per_s']:9.1f} "
-                  f"{'':>6} {gib(r['peak_memory_gib']):>9}")
+
+_MEDIAN = _by_kind(lambda r: f"{r['median_s']:9.3f}s", lambda r: f"{r['median_ms']:8.2f}ms")
+
+
+def _peak_gib(r: dict) -> str:
+    return gib(r["peak_memory_gib"])  # None on CPU
+
+
+# An error row shows its error where the median would be.
+TABLE = [("variant", "variant", "8"), ("mode", "mode", "8"),
+         ("batch", lambda r: r.get("batch", r.get("per_device_batch")), "5d"),
+         ("median", lambda r: f"{r['error']}: {r['message'][:80]}" if "error" in r else _MEDIAN(r), ">10"),
+         ("p10", _by_kind(lambda r: f"{r['p10_s']:8.3f}s", lambda r: f"{r['p10_ms']:7.2f}ms"), ">9"),
+         ("p90", _by_kind(lambda r: f"{r['p90_s']:8.3f}s", lambda r: f"{r['p90_ms']:7.2f}ms"), ">9"),
+         ("per s", _by_kind(lambda r: f"{r['samples_per_s']:9.1f}", lambda r: f"{r['steps_per_s']:9.1f}"), ">9"),
+         ("MFU", _by_kind(lambda r: f"{r['mfu_measured_peak']:6.1%}", lambda r: ""), ">6"),
+         ("peak GiB", _by_kind(_peak_gib, _peak_gib), ">9")]
 
 
 def sweep_failure(rows: list[dict]) -> str | None:
@@ -568,7 +575,8 @@ def main() -> None:
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     torch.manual_seed(0)
     info = {"device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-            "torch": torch.__version__, "transformers": transformers.__version__, "timm": timm.__version__}
+            "torch": torch.__version__, "transformers": transformers.__version__, "timm": timm.__version__,
+            "python": platform.python_version()}
     rate = matmul_rate(device)
     print(json.dumps({**info, "bf16_flops_per_s": rate}), flush=True)
     rows = []
@@ -576,11 +584,8 @@ def main() -> None:
         rows += bench_train(variant, args, device, rate) if args.train else bench_inference(variant, args, device)
         if device.type == "cuda":
             torch.cuda.empty_cache()
-    print_table(rows)
-    result = {**info, "bf16_flops_per_s": rate, "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    print_table(rows, TABLE)
+    write_result(args.out, {"bf16_flops_per_s": rate, "rows": rows}, environment=info)
     failure = sweep_failure(rows)
     if failure:
         sys.exit(failure)

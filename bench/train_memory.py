@@ -29,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import print_table, write_result  # noqa: E402
 from train_step import abstract_step, bench_config  # noqa: E402
 
 from cronus_jax.model.layers import REMAT_POLICIES  # noqa: E402
@@ -75,6 +76,11 @@ def step_memory(variant: str, stage: str, batch: int, scan_layers: bool, policy:
             "largest_residuals": [{"gib": b / GIB, "source": src} for src, b in by_source.most_common(3)]}
 
 
+TABLE = [("batch", "per_device_batch", "5d"), ("remat policy", lambda r: r["remat_policy"] or "none", "34"),
+         ("state GiB", "state_gib", "9.2f"), ("residual GiB", "residual_gib", "12.2f"),
+         ("at least GiB", "lower_bound_gib", "12.2f")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variant", "--config", default="qwen05b", help="model preset (tiny, qwen05b, llama7b)")
@@ -91,16 +97,9 @@ def main() -> None:
             row = step_memory(args.variant, args.stage, batch, args.scan_layers, None if policy == "none" else policy)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(f"\n{'batch':>5} {'remat policy':34} {'state GiB':>9} {'residual GiB':>12} {'at least GiB':>12}")
-    for r in rows:
-        print(f"{r['per_device_batch']:5d} {r['remat_policy'] or 'none':34} {r['state_gib']:9.2f} "
-              f"{r['residual_gib']:12.2f} {r['lower_bound_gib']:12.2f}")
-    result = {"variant": args.variant, "stage": args.stage, "scan_layers": args.scan_layers, "jax": jax.__version__,
-              "rows": rows}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result))
-
+    print_table(rows, TABLE)
+    write_result(args.out, {"variant": args.variant, "stage": args.stage, "scan_layers": args.scan_layers,
+                            "rows": rows})
 
 if __name__ == "__main__":
     main()

@@ -31,9 +31,10 @@ import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from inference import (add_split_rows_argument, compiled_memory_gib, device_ceilings, forward_flops, gib,  # noqa: E402
+from inference import (add_split_rows_argument, compiled_memory_gib, device_ceilings, forward_flops,  # noqa: E402
                        peak_memory_gib, random_params, timed)
 from profile_trace import PROFILE_HELP, profile_fields, steps_argument  # noqa: E402
+from report import gib, jax_environment, print_table, write_result  # noqa: E402
 from sweep import is_out_of_memory  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
@@ -99,6 +100,12 @@ def synthetic_batch(stage: str, model, batch: int):
     return cronus.PostTrainBatch(images, ids, mask, actions)
 
 
+TABLE = [("variant", "variant", "8"), ("stage", "stage", "10"), ("batch", "per_device_batch", "5d"),
+         ("median s", "median_s", "9.4f"), ("samples/s", "samples_per_s", "10.1f"), ("MFU", "mfu_measured_peak", "6.1%"),
+         ("nominal", lambda r: f"{r['mfu_nominal_peak']:7.1%}" if "mfu_nominal_peak" in r else "n/a", ">7"),
+         ("peak GiB", lambda r: gib(r["peak_memory_gib"]), ">9")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--variant", "--config", default="qwen05b", help="model preset (tiny, qwen05b, llama7b)")
@@ -119,7 +126,7 @@ def main() -> None:
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     ceilings = device_ceilings()
-    print(json.dumps({"device": jax.devices()[0].device_kind, "jax": jax.__version__, **ceilings}), flush=True)
+    print(json.dumps({**jax_environment(), **ceilings}), flush=True)
     nominal_tflops = args.peak_tflops or NOMINAL_BF16_TFLOPS.get(jax.devices()[0].device_kind)
     rows, failure = [], None
     for batch in args.batches:
@@ -168,17 +175,9 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         del state
         holder.clear()
-    print(f"\n{'variant':8} {'stage':10} {'batch':>5} {'median s':>9} {'samples/s':>10} {'MFU':>6} {'nominal':>7} "
-          f"{'peak GiB':>9}")
-    for r in rows:
-        nominal = f"{r['mfu_nominal_peak']:7.1%}" if "mfu_nominal_peak" in r else f"{'n/a':>7}"
-        print(f"{r['variant']:8} {r['stage']:10} {r['per_device_batch']:5d} {r['median_s']:9.4f} "
-              f"{r['samples_per_s']:10.1f} {r['mfu_measured_peak']:6.1%} {nominal} {gib(r['peak_memory_gib']):>9}")
-    result = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "ceilings": ceilings,
-              "nominal_bf16_tflops": nominal_tflops, "rows": rows, "failure": failure}
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
-    print(json.dumps(result), flush=True)
+    print_table(rows, TABLE)
+    write_result(args.out, {"ceilings": ceilings, "nominal_bf16_tflops": nominal_tflops, "rows": rows,
+                            "failure": failure})
     if failure and not (failure["out_of_memory"] and rows):
         sys.exit(f"train_step: batch {failure['batch']} failed with {failure['error']}: {failure['message']}")
 

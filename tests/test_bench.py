@@ -681,7 +681,7 @@ def test_eval_bench_times_the_policy_in_the_loop():
     policy in the loop, reported as env steps/s and trials per minute of 60-step trials."""
     result = run_bench("eval.py", "--config", "tiny", "--policies", "learned", "--batches", "2", "--steps", "2",
                        "--repeats", "1")
-    assert result["meta"]["device"] == "cpu"
+    assert result["device"] == "cpu"
     (row,) = result["rows"]
     assert (row["policy"], row["variant"], row["batch"], row["steps"]) == ("learned", "tiny", 2, 2)
     assert row["disturbance"] == "gaussian_noise@1:1" and row["image_size"] == 224

@@ -95,20 +95,6 @@ def read_json(path: Path, expected: str) -> Any:
         raise ValueError(f"{path} is not valid JSON ({e}); expected {expected}.") from None
 
 
-def raise_on_mismatch(what: str, missing: list[str], bad_shape: list[str], unexpected: list[str]) -> None:
-    """One ValueError listing every missing key, wrong shape and unexpected key, or nothing."""
-    if not (missing or bad_shape or unexpected):
-        return
-    parts = []
-    if missing:
-        parts.append(f"missing keys: {', '.join(missing)}")
-    if bad_shape:
-        parts.append(f"wrong shapes: {'; '.join(bad_shape)}")
-    if unexpected:
-        parts.append(f"unexpected keys: {', '.join(unexpected)}")
-    raise ValueError(f"{what} ({'. '.join(parts)}).")
-
-
 def read_hf_dir(directory: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """An HF model directory -> (config.json dict, merged state dict), single-file or sharded."""
     directory = Path(directory)

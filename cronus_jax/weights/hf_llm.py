@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from cronus_jax.model.config import LLMConfig
-from cronus_jax.weights.files import raise_on_mismatch
+from cronus_jax.weights.layout import LINEAR, MisShaped, Rule, Unexpected, linear_rules, state_to_tree, tree_to_state
 
 FAMILIES = ("llama", "qwen2")
 _ATTN = ("q_proj", "k_proj", "v_proj", "o_proj")
@@ -85,37 +85,37 @@ def llm_config_from_hf(hf_config: Mapping[str, Any]) -> dict[str, Any]:
     )
 
 
-def _layout(config: LLMConfig, prefix: str, lm_head_key: str) -> list[tuple[str, tuple[str, ...], tuple[int, ...], bool]]:
-    """(HF key, our path, HF shape, transpose?) for every tensor of the checkpoint."""
+def _rules(config: LLMConfig, prefix: str, lm_head_key: str) -> list[Rule]:
+    """Every tensor of an HF checkpoint for `config`."""
     c = config
     d, q, kv = c.width, c.heads * c.head_dim, c.kv_heads * c.head_dim
     out_in = {"q_proj": (q, d), "k_proj": (kv, d), "v_proj": (kv, d), "o_proj": (d, q),
               "gate_proj": (c.mlp_dim, d), "up_proj": (c.mlp_dim, d), "down_proj": (d, c.mlp_dim)}
-    rows = [(f"{prefix}embed_tokens.weight", ("embed_tokens", "embedding"), (c.vocab_size, d), False)]
+    rules = [Rule(f"{prefix}embed_tokens.weight", ("embed_tokens", "embedding"), (c.vocab_size, d))]
     for i in range(c.depth):
         hf, ours = f"{prefix}layers.{i}.", f"layers_{i}"
         for norm in _NORMS:
-            rows.append((f"{hf}{norm}.weight", (ours, norm, "weight"), (d,), False))
+            rules.append(Rule(f"{hf}{norm}.weight", (ours, norm, "weight"), (d,)))
         for name in _ATTN + _MLP:
             module = "self_attn" if name in _ATTN else "mlp"
-            rows.append((f"{hf}{module}.{name}.weight", (ours, name, "kernel"), out_in[name], True))
-            if c.qkv_bias and name in ("q_proj", "k_proj", "v_proj"):
-                rows.append((f"{hf}{module}.{name}.bias", (ours, name, "bias"), out_in[name][:1], False))
-    rows.append((f"{prefix}norm.weight", ("norm", "weight"), (d,), False))
+            bias = c.qkv_bias and name in ("q_proj", "k_proj", "v_proj")
+            rules += linear_rules(f"{hf}{module}.{name}", (ours, name), *out_in[name], bias=bias)
+    rules.append(Rule(f"{prefix}norm.weight", ("norm", "weight"), (d,)))
     if not c.tie_embeddings:
-        rows.append((lm_head_key, ("lm_head", "kernel"), (c.vocab_size, d), True))
-    return rows
+        rules.append(Rule(lm_head_key, ("lm_head", "kernel"), (c.vocab_size, d), LINEAR))
+    return rules
 
 
-def _check_inv_freq(key: str, value: np.ndarray, config: LLMConfig) -> str | None:
+def _check_inv_freq(key: str, value: np.ndarray, config: LLMConfig) -> MisShaped | None:
     """Old checkpoints store RoPE's inverse frequencies; they carry no weights but must match our theta."""
     hd = config.head_dim
     want = 1.0 / (config.rope_theta ** (np.arange(0, hd, 2, dtype=np.float64) / hd))
     got = np.asarray(value, dtype=np.float64)
     if got.shape != want.shape:
-        return f"{key}: shape {got.shape}, expected {want.shape}"
+        return MisShaped(key, got.shape, want.shape)
     if not np.allclose(got, want, rtol=1e-2, atol=0.0):
-        return f"{key}: inverse frequencies do not match rope_theta={config.rope_theta}"
+        return MisShaped(key, got.shape, want.shape,
+                         f"inverse frequencies do not match rope_theta={config.rope_theta}")
     return None
 
 
@@ -128,62 +128,29 @@ def llm_params_from_hf(state: Mapping[str, Any], config: LLMConfig, prefix: str 
     missing key, unexpected key and shape mismatch is collected and raised as one ValueError.
     """
     config.validate("llm")
-    layout = _layout(config, prefix, lm_head_key)
     embed_key = f"{prefix}embed_tokens.weight"
-    missing, bad_shape, unexpected = [], [], []
-    params: dict[str, Any] = {}
-    used = set()
-    for key, path, shape, transpose in layout:
-        if key not in state:
-            if key == lm_head_key and embed_key in state:
-                key = embed_key  # tied HF checkpoint, untied CausalLM: start lm_head from the embedding
-            else:
-                missing.append(f"{key} {shape}")
-                continue
-        value = np.asarray(state[key])
-        used.add(key)
-        if value.shape != shape:
-            bad_shape.append(f"{key}: shape {value.shape}, expected {shape}")
-            continue
-        node = params
-        for name in path[:-1]:
-            node = node.setdefault(name, {})
-        node[path[-1]] = np.ascontiguousarray(value.T) if transpose else value
-    for key in state:
-        if key in used:
-            continue
-        if config.tie_embeddings and key == lm_head_key and embed_key in state:
-            if np.shape(state[key]) == np.shape(state[embed_key]) and np.array_equal(
-                    np.asarray(state[key]), np.asarray(state[embed_key])):
-                continue
-            unexpected.append(f"{key} {np.shape(state[key])} (the config ties embeddings but it differs "
-                              f"from {embed_key})")
-            continue
-        if key.startswith(prefix) and _INV_FREQ.fullmatch(key[len(prefix):]):
-            problem = _check_inv_freq(key, state[key], config)
-            if problem:
-                bad_shape.append(problem)
-            continue
-        unexpected.append(f"{key} {np.shape(state[key])}")
-    raise_on_mismatch(f"The HF checkpoint does not match the {config.family} LLMConfig", missing, bad_shape,
-                      unexpected)
+    has_head, has_embed = lm_head_key in state, embed_key in state
+    # A tied checkpoint read into an untied CausalLM: the lm_head rule reads the embedding.
+    head_key = embed_key if has_embed and not has_head and not config.tie_embeddings else lm_head_key
+    # A tied CausalLM takes the checkpoint's own lm_head only as a copy of the embedding (checked below).
+    redundant_head = config.tie_embeddings and has_head and has_embed
+    # Old checkpoints' RoPE buffers hold no weights, only what rope_theta gives (checked below).
+    buffers = [key for key in state if key.startswith(prefix) and _INV_FREQ.fullmatch(key[len(prefix):])]
+    aside = set(buffers) | ({lm_head_key} if redundant_head else set())
+    params, report = state_to_tree({k: v for k, v in state.items() if k not in aside},
+                                   _rules(config, prefix, head_key))
+    report.mis_shaped += [problem for key in buffers if (problem := _check_inv_freq(key, state[key], config))]
+    if redundant_head and not np.array_equal(np.asarray(state[lm_head_key]), np.asarray(state[embed_key])):
+        report.unexpected.append(Unexpected(lm_head_key, np.shape(state[lm_head_key]),
+                                            f"the config ties embeddings but it differs from {embed_key}"))
+    report.raise_if_any(f"The HF checkpoint does not match the {config.family} LLMConfig")
     return params
 
 
 def llm_params_to_hf(params: Mapping[str, Any], config: LLMConfig, prefix: str = "model.",
                      lm_head_key: str = "lm_head.weight") -> dict[str, np.ndarray]:
-    """The inverse of `llm_params_from_hf`: a `CausalLM` tree -> a flat HF state dict (numpy)."""
-    state = {}
-    for key, path, shape, transpose in _layout(config, prefix, lm_head_key):
-        node = params
-        try:
-            for name in path:
-                node = node[name]
-        except KeyError:
-            raise ValueError(f"params lack {'/'.join(path)}; expected an array for {key} {shape}.") from None
-        value = np.asarray(node)
-        value = np.ascontiguousarray(value.T) if transpose else value
-        if value.shape != shape:
-            raise ValueError(f"params {'/'.join(path)} has shape {np.shape(node)}; {key} expects {shape}.")
-        state[key] = value
+    """The inverse of `llm_params_from_hf`: a `CausalLM` tree -> a flat HF state dict (numpy). Missing,
+    mis-shaped and unexpected parameters are collected and raised as one ValueError."""
+    state, report = tree_to_state(params, _rules(config, prefix, lm_head_key))
+    report.raise_if_any(f"The CausalLM parameters do not match the {config.family} LLMConfig")
     return state

@@ -19,6 +19,7 @@ import numpy as np
 from cronus_jax.model.config import DIT_SIZES, CronusConfig
 from cronus_jax.weights import files, timm_vit
 from cronus_jax.weights.hf_llm import llm_params_from_hf, llm_params_to_hf
+from cronus_jax.weights.layout import Report, Rule, Unexpected, linear_rules, state_to_tree, tree_to_state
 
 PARTS = ("vision_backbone", "projector", "llm_backbone", "action_model")
 OPTIONAL_PARTS = ("ema_diffusion",)
@@ -158,81 +159,59 @@ def _get(state: State, key: str, part: str) -> np.ndarray:
 # The decoder: `net.*` <-> modulator / dit / uncondition
 
 
-def _decoder_layout(config: CronusConfig) -> list[tuple[str, tuple[str, ...], tuple[int, ...], bool]]:
-    """(official key, our path under params, official shape, transpose?) for the action model."""
+def _decoder_rules(config: CronusConfig) -> list[Rule]:
+    """Every tensor of the action model, at its path under params."""
     c, d = config.decoder, config.llm.width
     w, a, n = c.width, c.action_dim, config.num_div_chunks
     chunk = d // n
     hidden = int(w * c.mlp_ratio)
-
-    def linear(key, path, out_f, in_f):
-        return [(f"{key}.weight", path + ("kernel",), (out_f, in_f), True),
-                (f"{key}.bias", path + ("bias",), (out_f,), False)]
-
-    rows = linear("net.x_embedder.linear", ("dit", "action_embedder"), w, a)
-    rows += linear("net.t_embedder.mlp.0", ("dit", "timestep_embedder", "fc1"), w, 256)
-    rows += linear("net.t_embedder.mlp.2", ("dit", "timestep_embedder", "fc2"), w, w)
-    rows += linear("net.z_embedder.linear_0", ("modulator", "past_proj"), w, d)
-    rows += linear("net.z_embedder.extend_net.0", ("modulator", "div"), n * chunk, d)
-    rows += linear("net.z_embedder.linear", ("modulator", "chunk_proj"), w, chunk)
-    rows.append(("net.z_embedder.uncondition", ("uncondition",), (config.num_frames, d), False))
-    rows.append(("net.positional_embedding", ("dit", "pos_embed"), (c.chunk_length + 1, w), False))
-    rows.append(("net.condition_positional_embedding", ("modulator", "pos_embed"),
-                 (config.num_condition_tokens, w), False))
+    rules = linear_rules("net.x_embedder.linear", ("dit", "action_embedder"), w, a)
+    rules += linear_rules("net.t_embedder.mlp.0", ("dit", "timestep_embedder", "fc1"), w, 256)
+    rules += linear_rules("net.t_embedder.mlp.2", ("dit", "timestep_embedder", "fc2"), w, w)
+    rules += linear_rules("net.z_embedder.linear_0", ("modulator", "past_proj"), w, d)
+    rules += linear_rules("net.z_embedder.extend_net.0", ("modulator", "div"), n * chunk, d)
+    rules += linear_rules("net.z_embedder.linear", ("modulator", "chunk_proj"), w, chunk)
+    rules.append(Rule("net.z_embedder.uncondition", ("uncondition",), (config.num_frames, d)))
+    rules.append(Rule("net.positional_embedding", ("dit", "pos_embed"), (c.chunk_length + 1, w)))
+    rules.append(Rule("net.condition_positional_embedding", ("modulator", "pos_embed"),
+                      (config.num_condition_tokens, w)))
     for i in range(c.depth):
         b, ours = f"net.blocks.{i}", ("dit", f"blocks_{i}")
-        rows += linear(f"{b}.attn.qkv", ours + ("attn", "qkv"), 3 * w, w)
-        rows += linear(f"{b}.attn.proj", ours + ("attn", "proj"), w, w)
-        rows += linear(f"{b}.cross_attn.q", ours + ("cross_attn", "q"), w, w)
-        rows += linear(f"{b}.cross_attn.kv", ours + ("cross_attn", "kv"), 2 * w, w)
-        rows += linear(f"{b}.cross_attn.proj", ours + ("cross_attn", "proj"), w, w)
-        rows += linear(f"{b}.mlp.fc1", ours + ("mlp", "fc1"), hidden, w)
-        rows += linear(f"{b}.mlp.fc2", ours + ("mlp", "fc2"), w, hidden)
-    rows += linear("net.final_layer.linear", ("dit", "final"), a, w)
-    return rows
+        rules += linear_rules(f"{b}.attn.qkv", ours + ("attn", "qkv"), 3 * w, w)
+        rules += linear_rules(f"{b}.attn.proj", ours + ("attn", "proj"), w, w)
+        rules += linear_rules(f"{b}.cross_attn.q", ours + ("cross_attn", "q"), w, w)
+        rules += linear_rules(f"{b}.cross_attn.kv", ours + ("cross_attn", "kv"), 2 * w, w)
+        rules += linear_rules(f"{b}.cross_attn.proj", ours + ("cross_attn", "proj"), w, w)
+        rules += linear_rules(f"{b}.mlp.fc1", ours + ("mlp", "fc1"), hidden, w)
+        rules += linear_rules(f"{b}.mlp.fc2", ours + ("mlp", "fc2"), w, hidden)
+    rules += linear_rules("net.final_layer.linear", ("dit", "final"), a, w)
+    return rules
 
 
-def _projector_layout(config: CronusConfig) -> list[tuple[str, tuple[str, ...], tuple[int, ...], bool]]:
+def _projector_rules(config: CronusConfig) -> list[Rule]:
     v, d = config.vision_width, config.llm.width
     shapes = {"fused-gelu-mlp": {"fc1": (4 * v, v), "fc2": (d, 4 * v), "fc3": (d, d)},
               "gelu-mlp": {"fc1": (d, v), "fc2": (d, d)},
               "linear": {"fc1": (d, v)}}[config.projector]
-    rows = []
+    rules = []
     for ours, key in PROJECTOR_KEYS[config.projector].items():
-        out_f, in_f = shapes[ours]
-        rows += [(f"{key}.weight", (ours, "kernel"), (out_f, in_f), True),
-                 (f"{key}.bias", (ours, "bias"), (out_f,), False)]
-    return rows
+        rules += linear_rules(key, (ours,), *shapes[ours])
+    return rules
 
 
-def _from_layout(state: State, layout, part: str, problems: list[str]) -> dict[str, Any]:
-    tree: dict[str, Any] = {}
-    expected = {key for key, *_ in layout}
-    for key, path, shape, transpose in layout:
-        if key not in state:
-            problems.append(f"{part}: missing {key} {shape}")
-            continue
-        value = np.asarray(state[key])
-        if value.shape != shape:
-            problems.append(f"{part}: {key} has shape {value.shape}, expected {shape}")
-            continue
-        node = tree
-        for name in path[:-1]:
-            node = node.setdefault(name, {})
-        node[path[-1]] = np.ascontiguousarray(value.T) if transpose else value
-    problems.extend(f"{part}: unexpected {k} {np.shape(state[k])}" for k in state if k not in expected)
-    return tree
+def _part_problems(part: str, report: Report) -> list[str]:
+    """A part's report as entries of the whole checkpoint's error, each naming the part: "PART: missing KEY
+    SHAPE", "PART: KEY has shape FOUND, expected EXPECTED", "PART: unexpected KEY SHAPE"."""
+    return ([f"{part}: missing {m}" for m in report.missing]
+            + [f"{part}: {p.name} has shape {p.found}, expected {p.expected}" for p in report.mis_shaped]
+            + [f"{part}: unexpected {u}" for u in report.unexpected])
 
 
-def _to_layout(tree: Mapping[str, Any], layout) -> dict[str, np.ndarray]:
-    out = {}
-    for key, path, _, transpose in layout:
-        node = tree
-        for name in path:
-            node = node[name]
-        value = np.asarray(node)
-        out[key] = np.ascontiguousarray(value.T) if transpose else value
-    return out
+def _exported(tree: Mapping[str, Any], rules: list[Rule], what: str, allow_unused: tuple[str, ...] = ()
+              ) -> dict[str, np.ndarray]:
+    state, report = tree_to_state(tree, rules, allow_unused=allow_unused)
+    report.raise_if_any(f"The {what} parameters do not match the CronusConfig")
+    return state
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -252,9 +231,11 @@ def params_from_official(parts: Mapping[str, State], config: CronusConfig, *, us
         backbone["vision"][name] = _collect(problems, "vision_backbone",
                                             lambda: timm_vit.vit_params_from_timm(sub, getattr(config, name),
                                                                                   prefix=""), prefix)
-    strays = [k for k in vision if not any(k.startswith(p) for p, _ in FEATURIZERS.values())]
-    problems.extend(f"vision_backbone: unexpected {k} {np.shape(vision[k])}" for k in strays)
-    backbone["projector"] = _from_layout(parts["projector"], _projector_layout(config), "projector", problems)
+    featurizers = tuple(prefix for prefix, _ in FEATURIZERS.values())
+    strays = Report(unexpected=[Unexpected(k, np.shape(v)) for k, v in vision.items() if not k.startswith(featurizers)])
+    problems += _part_problems("vision_backbone", strays)
+    backbone["projector"], report = state_to_tree(parts["projector"], _projector_rules(config))
+    problems += _part_problems("projector", report)
     backbone["llm"] = _collect(problems, "llm_backbone", lambda: llm_params_from_hf(
         parts["llm_backbone"], config.llm, prefix=_LLM_PREFIX, lm_head_key=_LM_HEAD), "")
     decoder_part = "action_model"
@@ -262,7 +243,8 @@ def params_from_official(parts: Mapping[str, State], config: CronusConfig, *, us
         if "ema_diffusion" not in parts:
             raise ValueError("use_ema=True but the checkpoint has no 'ema_diffusion' part.")
         decoder_part = "ema_diffusion"
-    decoder = _from_layout(parts[decoder_part], _decoder_layout(config), decoder_part, problems)
+    decoder, report = state_to_tree(parts[decoder_part], _decoder_rules(config))
+    problems += _part_problems(decoder_part, report)
     if problems:
         raise ValueError(f"the checkpoint does not match the inferred config ({len(problems)} problems): "
                          + "; ".join(problems))
@@ -286,8 +268,8 @@ def params_to_official(params: Mapping[str, Any], config: CronusConfig) -> dict[
         vision.update({prefix + k: v for k, v in sub.items()})
     return {
         "vision_backbone": vision,
-        "projector": _to_layout(p["backbone"]["projector"], _projector_layout(config)),
+        "projector": _exported(p["backbone"]["projector"], _projector_rules(config), "projector"),
         "llm_backbone": llm_params_to_hf(p["backbone"]["llm"], config.llm, prefix=_LLM_PREFIX,
                                          lm_head_key=_LM_HEAD),
-        "action_model": _to_layout(p, _decoder_layout(config)),
+        "action_model": _exported(p, _decoder_rules(config), "decoder", allow_unused=("backbone/",)),
     }

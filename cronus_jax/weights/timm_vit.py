@@ -35,19 +35,15 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig
-from cronus_jax.weights.files import raise_on_mismatch
+from cronus_jax.weights.layout import CONV, Missing, MisShaped, Rule, linear_rules, state_to_tree, tree_to_state
 
 STYLES = ("siglip", "dinov2")
 DINOV2_INIT_VALUES = 1e-5  # timm's LayerScale init for DINOv2; only an init value, never read on import
-
-# (timm key without prefix, our path, timm shape, transform): "T" transposes a linear weight,
-# "conv" turns OIHW into HWIO, None copies.
-Row = tuple[str, tuple[str, ...], tuple[int, ...], "str | None"]
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -232,61 +228,45 @@ def _layout_hint(state: Mapping[str, Any], prefix: str) -> str:
 # Tensors
 
 
-def _layout(c: ViTConfig) -> list[Row]:
+def _rules(c: ViTConfig, prefix: str) -> list[Rule]:
     """Every tensor of a timm checkpoint for `c`, except pos_embed (handled on its own)."""
     d, m, p = c.width, c.mlp_dim, c.patch_size
 
-    def linear(key: str, path: tuple[str, ...], out_f: int, in_f: int) -> list[Row]:
-        return [(f"{key}.weight", path + ("kernel",), (out_f, in_f), "T"),
-                (f"{key}.bias", path + ("bias",), (out_f,), None)]
+    def linear(key: str, path: tuple[str, ...], out_f: int, in_f: int) -> list[Rule]:
+        return linear_rules(prefix + key, path, out_f, in_f)
 
-    def norm(key: str, path: tuple[str, ...]) -> list[Row]:
-        return [(f"{key}.weight", path + ("scale",), (d,), None), (f"{key}.bias", path + ("bias",), (d,), None)]
+    def norm(key: str, path: tuple[str, ...]) -> list[Rule]:
+        return [Rule(f"{prefix}{key}.weight", path + ("scale",), (d,)),
+                Rule(f"{prefix}{key}.bias", path + ("bias",), (d,))]
 
-    rows: list[Row] = [("patch_embed.proj.weight", ("patch_embed", "kernel"), (d, 3, p, p), "conv"),
-                       ("patch_embed.proj.bias", ("patch_embed", "bias"), (d,), None)]
+    rules = [Rule(prefix + "patch_embed.proj.weight", ("patch_embed", "kernel"), (d, 3, p, p), CONV),
+             Rule(prefix + "patch_embed.proj.bias", ("patch_embed", "bias"), (d,))]
     if c.class_token:
-        rows.append(("cls_token", ("cls_token",), (1, 1, d), None))
+        rules.append(Rule(prefix + "cls_token", ("cls_token",), (1, 1, d)))
     if c.num_registers:
-        rows.append(("reg_token", ("reg_token",), (1, c.num_registers, d), None))
+        rules.append(Rule(prefix + "reg_token", ("reg_token",), (1, c.num_registers, d)))
     for i in range(c.depth):
         b, ours = f"blocks.{i}", f"blocks_{i}"
-        rows += norm(f"{b}.norm1", (ours, "norm1"))
-        rows += linear(f"{b}.attn.qkv", (ours, "attn", "qkv"), 3 * d, d)
-        rows += linear(f"{b}.attn.proj", (ours, "attn", "proj"), d, d)
+        rules += norm(f"{b}.norm1", (ours, "norm1"))
+        rules += linear(f"{b}.attn.qkv", (ours, "attn", "qkv"), 3 * d, d)
+        rules += linear(f"{b}.attn.proj", (ours, "attn", "proj"), d, d)
         if c.layer_scale is not None:
-            rows.append((f"{b}.ls1.gamma", (ours, "ls1", "gamma"), (d,), None))
-        rows += norm(f"{b}.norm2", (ours, "norm2"))
-        rows += linear(f"{b}.mlp.fc1", (ours, "mlp", "fc1"), m, d)
-        rows += linear(f"{b}.mlp.fc2", (ours, "mlp", "fc2"), d, m)
+            rules.append(Rule(f"{prefix}{b}.ls1.gamma", (ours, "ls1", "gamma"), (d,)))
+        rules += norm(f"{b}.norm2", (ours, "norm2"))
+        rules += linear(f"{b}.mlp.fc1", (ours, "mlp", "fc1"), m, d)
+        rules += linear(f"{b}.mlp.fc2", (ours, "mlp", "fc2"), d, m)
         if c.layer_scale is not None:
-            rows.append((f"{b}.ls2.gamma", (ours, "ls2", "gamma"), (d,), None))
-    rows += norm("norm", ("norm",))
+            rules.append(Rule(f"{prefix}{b}.ls2.gamma", (ours, "ls2", "gamma"), (d,)))
+    rules += norm("norm", ("norm",))
     if c.attention_pool:
-        rows.append(("attn_pool.latent", ("attn_pool", "latent"), (1, 1, d), None))
-        rows += linear("attn_pool.q", ("attn_pool", "attn", "q"), d, d)
-        rows += linear("attn_pool.kv", ("attn_pool", "attn", "kv"), 2 * d, d)
-        rows += linear("attn_pool.proj", ("attn_pool", "attn", "proj"), d, d)
-        rows += norm("attn_pool.norm", ("attn_pool", "norm"))
-        rows += linear("attn_pool.mlp.fc1", ("attn_pool", "mlp", "fc1"), m, d)
-        rows += linear("attn_pool.mlp.fc2", ("attn_pool", "mlp", "fc2"), d, m)
-    return rows
-
-
-def _to_ours(value: np.ndarray, transform: str | None) -> np.ndarray:
-    if transform == "T":
-        return np.ascontiguousarray(value.T)
-    if transform == "conv":
-        return np.ascontiguousarray(value.transpose(2, 3, 1, 0))  # OIHW -> HWIO
-    return value
-
-
-def _to_timm(value: np.ndarray, transform: str | None) -> np.ndarray:
-    if transform == "T":
-        return np.ascontiguousarray(value.T)
-    if transform == "conv":
-        return np.ascontiguousarray(value.transpose(3, 2, 0, 1))  # HWIO -> OIHW
-    return value
+        rules.append(Rule(prefix + "attn_pool.latent", ("attn_pool", "latent"), (1, 1, d)))
+        rules += linear("attn_pool.q", ("attn_pool", "attn", "q"), d, d)
+        rules += linear("attn_pool.kv", ("attn_pool", "attn", "kv"), 2 * d, d)
+        rules += linear("attn_pool.proj", ("attn_pool", "attn", "proj"), d, d)
+        rules += norm("attn_pool.norm", ("attn_pool", "norm"))
+        rules += linear("attn_pool.mlp.fc1", ("attn_pool", "mlp", "fc1"), m, d)
+        rules += linear("attn_pool.mlp.fc2", ("attn_pool", "mlp", "fc2"), d, m)
+    return rules
 
 
 def _as_config(config: ViTConfig | Mapping[str, Any]) -> ViTConfig:
@@ -294,13 +274,6 @@ def _as_config(config: ViTConfig | Mapping[str, Any]) -> ViTConfig:
         config = ViTConfig(**config)
     config.validate("vit")
     return config
-
-
-def _set(tree: dict[str, Any], path: Iterable[str], value: Any) -> None:
-    *parents, leaf = path
-    for name in parents:
-        tree = tree.setdefault(name, {})
-    tree[leaf] = value
 
 
 def vit_params_from_timm(state: Mapping[str, Any], config: ViTConfig | Mapping[str, Any], prefix: str = "", *,
@@ -314,55 +287,36 @@ def vit_params_from_timm(state: Mapping[str, Any], config: ViTConfig | Mapping[s
     unexpected key and shape mismatch is collected and raised as one ValueError.
     """
     c = _as_config(config)
-    missing, bad_shape, unexpected = [], [], []
-    params: dict[str, Any] = {}
-    used: set[str] = set()
-    for name, path, shape, transform in _layout(c):
-        key = prefix + name
-        if key not in state:
-            missing.append(f"{key} {shape}")
-            continue
-        used.add(key)
-        value = np.asarray(state[key])
-        if value.shape != shape:
-            bad_shape.append(f"{key}: shape {value.shape}, expected {shape}")
-            continue
-        _set(params, path, _to_ours(value, transform))
-
-    key = prefix + "pos_embed"
-    grid_side = c.image_size // c.patch_size
-    if key not in state:
-        missing.append(f"{key} {(1, c.num_patches, c.width)}")
+    pos_key = prefix + "pos_embed"
+    params, report = state_to_tree({k: v for k, v in state.items() if k != pos_key}, _rules(c, prefix),
+                                   allow_unused=allow_unused)
+    if pos_key not in state:
+        report.missing.append(Missing(pos_key, (1, c.num_patches, c.width)))
     else:
-        used.add(key)
-        pos, problem = _import_pos_embed(np.asarray(state[key]), c, params, grid_side, resize_pos_embed)
+        pos, problem = _import_pos_embed(pos_key, np.asarray(state[pos_key]), c, params, resize_pos_embed)
         if problem:
-            bad_shape.append(f"{key}: {problem}")
+            report.mis_shaped.append(problem)
         else:
             params["pos_embed"] = pos
-
-    allow = tuple(allow_unused)
-    for key in state:
-        if key not in used and not key.startswith(allow):
-            unexpected.append(f"{key} {np.shape(state[key])}")
     what = "The timm checkpoint does not match the ViTConfig"
-    if missing or unexpected:
+    if report.missing or report.unexpected:
         what += _layout_hint(state, prefix)
-    raise_on_mismatch(what, missing, bad_shape, unexpected)
+    report.raise_if_any(what)
     return params
 
 
-def _import_pos_embed(pos: np.ndarray, c: ViTConfig, params: dict[str, Any], grid_side: int,
-                      resize: bool) -> tuple[np.ndarray | None, str | None]:
+def _import_pos_embed(key: str, pos: np.ndarray, c: ViTConfig, params: dict[str, Any], resize: bool
+                      ) -> tuple[np.ndarray | None, MisShaped | None]:
     """(our pos_embed, None) or (None, what is wrong). Folds prefix rows into the already imported
     cls/reg tokens (timm no_embed_class=False) and resamples the grid when `resize`."""
     expected = (1, c.num_patches, c.width)
+    grid_side = c.image_size // c.patch_size
     if pos.ndim != 3 or pos.shape[0] != 1 or pos.shape[2] != c.width:
-        return None, f"shape {pos.shape}, expected {expected}"
+        return None, MisShaped(key, pos.shape, expected)
     grid = _pos_grid(pos.shape[1], c.num_prefix_tokens)
     if grid is None:
-        return None, (f"shape {pos.shape} is neither a square grid nor {c.num_prefix_tokens} prefix rows plus "
-                      f"a square grid; expected {expected}")
+        return None, MisShaped(key, pos.shape, expected, f"shape {pos.shape} is neither a square grid nor "
+                               f"{c.num_prefix_tokens} prefix rows plus a square grid; expected {expected}")
     side, prefix_rows = grid
     if prefix_rows:
         # Constant tokens: adding their position row once, here, is what timm does at every forward.
@@ -374,8 +328,9 @@ def _import_pos_embed(pos: np.ndarray, c: ViTConfig, params: dict[str, Any], gri
         pos = pos[:, prefix_rows:]
     if side != grid_side:
         if not resize:
-            return None, (f"a {side}x{side} position grid ({pos.shape[1]} rows), expected {grid_side}x{grid_side} "
-                          f"for image_size={c.image_size}; pass resize_pos_embed=True to resample it bicubically")
+            return None, MisShaped(key, pos.shape, expected, (
+                f"a {side}x{side} position grid ({pos.shape[1]} rows), expected {grid_side}x{grid_side} for "
+                f"image_size={c.image_size}; pass resize_pos_embed=True to resample it bicubically"))
         pos = resample_pos_embed(pos, (grid_side, grid_side))
     return pos, None
 
@@ -386,31 +341,7 @@ def vit_params_to_timm(params: Mapping[str, Any], config: ViTConfig | Mapping[st
     `no_embed_class` layout, without any classifier head. Missing, mis-shaped and unexpected parameters
     are collected and raised as one ValueError."""
     c = _as_config(config)
-    rows = _layout(c) + [("pos_embed", ("pos_embed",), (1, c.num_patches, c.width), None)]
-    missing, bad_shape = [], []
-    state: dict[str, np.ndarray] = {}
-    for name, path, shape, transform in rows:
-        node: Any = params
-        try:
-            for part in path:
-                node = node[part]
-        except (KeyError, TypeError):
-            missing.append(f"{'/'.join(path)} (for {prefix + name} {shape})")
-            continue
-        value = _to_timm(np.asarray(node), transform)
-        if value.shape != shape:
-            bad_shape.append(f"{'/'.join(path)}: shape {np.shape(node)}, {prefix + name} expects {shape}")
-            continue
-        state[prefix + name] = value
-    known = {path for _, path, _, _ in rows}
-    unexpected = [f"{'/'.join(path)} {np.shape(leaf)}" for path, leaf in _leaves(params) if path not in known]
-    raise_on_mismatch("The ViT parameters do not match the ViTConfig", missing, bad_shape, unexpected)
+    rules = _rules(c, prefix) + [Rule(prefix + "pos_embed", ("pos_embed",), (1, c.num_patches, c.width))]
+    state, report = tree_to_state(params, rules)
+    report.raise_if_any("The ViT parameters do not match the ViTConfig")
     return state
-
-
-def _leaves(tree: Any, path: tuple[str, ...] = ()) -> Iterable[tuple[tuple[str, ...], Any]]:
-    if isinstance(tree, Mapping):
-        for key, value in tree.items():
-            yield from _leaves(value, path + (str(key),))
-    else:
-        yield path, tree
