@@ -792,3 +792,28 @@ def test_train_step_bench_exits_non_zero_and_names_the_batch_when_no_batch_is_me
     import train_step
     assert train_step.is_out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 5 GiB"))
     assert not train_step.is_out_of_memory(RuntimeError("Unsupported sequence length Q 261, KV 261"))
+
+
+def test_decoder_fit_bench_trains_the_decoder_and_scores_its_samples():
+    result = run_bench("decoder_fit.py", "--steps", "40", "--at", "20", "--states", "64", "--batch", "16")
+    assert [(r["step"], r["guidance"]) for r in result["rows"]] == [(20, 1.0), (20, 1.5), (40, 1.0), (40, 1.5)]
+    first, last = result["rows"][0], result["rows"][-2]
+    assert last["loss"] < first["loss"]  # the decoder learns
+    for row in result["rows"]:
+        assert 0.0 <= row["gripper_wrong"] <= 1.0 and row["first_action_mae"] >= 0.0
+
+
+def test_decoder_fit_errors_score_motion_and_the_grippers_open_state():
+    sys.path.insert(0, str(ROOT / "bench"))
+    import decoder_fit
+
+    features, targets = decoder_fit.conditioned_chunks(8, 4, 16, 5, 7)
+    assert features.shape == (8, 4, 16) and targets.shape == (8, 5, 7)
+    assert np.abs(targets[..., :6]).max() <= 1.0 and set(np.unique(targets[..., 6])) <= {0.0, 1.0}
+    sampled = targets.copy()
+    sampled[:, 0, 0] += 0.6  # one motion dim of the first action off by 0.6
+    sampled[:, :, 6] = 1.0 - targets[:, :, 6]  # every gripper flipped
+    errors = decoder_fit.sample_errors(sampled, targets)
+    assert errors["first_action_mae"] == pytest.approx(0.1, abs=1e-6)  # 0.6 over 6 motion dims
+    assert errors["motion_mae"] == pytest.approx(0.6 / 30, abs=1e-6)  # over 5 actions x 6 dims
+    assert errors["gripper_wrong"] == 1.0
