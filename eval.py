@@ -14,10 +14,18 @@ controller, physics, success check. It prints a per-task table; its last line is
 summary.json and report.md (with 95% intervals and the provenance record), plots, and ``--videos`` MP4/GIF files
 of the frames the policy saw. ``--rerun DIR/summary.json`` runs that evaluation again from its record and checks
 that every trial's success and actions_digest come out the same.
+
+``--latency_steps 0,1,2,4`` (or ``--latency_ms 300`` / ``auto``) evaluates as a real robot runs: the action
+computed from the frame of step t takes effect at step t + d (`evaluation/latency.py`), each delay over the same
+trials, with a table of success against latency; for several delays the last line is
+``{"by_latency": {"<d>": summary, ...}}``. ``--compare A B`` evaluates two checkpoints on identical trials (each
+one's report in --out/a and --out/b) and reports the paired difference of success (bootstrap interval) and
+McNemar's exact test; its last line is ``{"comparison": [group, ...]}``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -70,13 +78,19 @@ flags.DEFINE_string("unnorm_key", None, "the dataset whose statistics unnormalis
                     "checkpoint holds several and not exactly one of them is of the robot the suite mirrors")
 flags.DEFINE_string("rerun", None, "DIR/summary.json of an earlier --out: run that evaluation again (its flags from\n"
                     "the record) and check each trial's success and actions_digest against DIR/trials.json")
+flags.DEFINE_list("latency_steps", [], "delays in control steps (comma list): the action computed from step t's frame\n"
+                  "takes effect at step t + d; each delay is evaluated over the same trials (default: none)")
+flags.DEFINE_list("latency_ms", [], "latencies in ms (comma list), each the delay ceil(L / the suite's control\n"
+                  "period), or 'auto': the policy's compiled step time measured on this machine")
+flags.DEFINE_multi_string("compare", [], "two checkpoints, --compare A B: both evaluated on the same trials, the\n"
+                          "paired difference of success and McNemar's exact test written to --out")
 FLAGS = flags.FLAGS
 
 # The flags that decide an evaluation's results: recorded in its provenance, and what --rerun restores.
 RESULT_FLAGS = ("policy", "checkpoint", "suite", "benchmark", "settings", "tasks", "max_steps", "trials_per_task",
                 "batch_size", "seed", "camera", "sample_steps", "guidance_scale", "release_guidance", "execution",
                 "horizon", "chunk_steps", "crop_area", "dit_kernels", "attention", "gemms", "graphs", "videos",
-                "unnorm_key")
+                "unnorm_key", "latency_steps", "latency_ms")
 
 
 def print_table(summary: dict) -> None:
@@ -102,6 +116,40 @@ def check_flags() -> None:
             raise ConfigError(f"--{name}={getattr(FLAGS, name)} must be >= 0.")
     if FLAGS.videos and not FLAGS.out and not FLAGS.rerun:  # a rerun films as its record did, to run one program
         raise ConfigError("--videos needs --out, the directory the videos go to.")
+    if FLAGS.compare:
+        check_compare()
+
+
+def check_compare() -> None:
+    """--compare names two checkpoints that exist, and nothing that would pick another policy."""
+    from cronus_jax.evaluation.policy_loop import checkpoint_kind
+
+    if len(FLAGS.compare) != 2:
+        raise ConfigError(f"--compare got {len(FLAGS.compare)} checkpoint(s); expected two: --compare A B.")
+    if FLAGS.checkpoint:
+        raise ConfigError("--compare evaluates its own two checkpoints; drop --checkpoint.")
+    for path in FLAGS.compare:
+        checkpoint_kind(path, flag="--compare")
+
+
+def compare_argv(argv: list[str]) -> list[str]:
+    """`--compare A B` (one flag, two values, which absl does not parse) -> `--compare=A --compare=B`; the other
+    arguments as they are."""
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in ("--compare", "-compare"):
+            values = []
+            for value in argv[i + 1:i + 3]:
+                if value.startswith("-"):
+                    break
+                values.append(value)
+            if values:
+                out += [f"--compare={v}" for v in values]
+                i += 1 + len(values)
+                continue
+        out.append(argv[i])
+        i += 1
+    return out
 
 
 def read_record(path: str) -> tuple[dict, list[dict]]:
@@ -112,10 +160,18 @@ def read_record(path: str) -> tuple[dict, list[dict]]:
     if FLAGS.out and Path(FLAGS.out).resolve() == summary_path.parent.resolve():
         raise ConfigError(f"--out={FLAGS.out} is the record's own directory; expected another one for the rerun.")
     trials_path = summary_path.parent / "trials.json"
+    try:
+        summary = json.loads(summary_path.read_text())
+    except ValueError as e:
+        raise ConfigError(f"--rerun={path}: {type(e).__name__} reading it; expected the JSON that eval.py --out "
+                          "wrote.") from None
+    if isinstance(summary, dict) and "comparison" in summary:
+        raise ConfigError(f"--rerun={path} is the summary of a --compare; expected its a/summary.json or "
+                          "b/summary.json, the record of one side's evaluation.")
     if not trials_path.is_file():
         raise ConfigError(f"--rerun={path}: {trials_path} is missing; expected the trials.json written beside it.")
     try:
-        record, rows = json.loads(summary_path.read_text()).get("provenance"), json.loads(trials_path.read_text())
+        record, rows = summary.get("provenance"), json.loads(trials_path.read_text())
     except (ValueError, AttributeError) as e:
         raise ConfigError(f"--rerun={path}: {type(e).__name__} reading it or {trials_path.name}; expected the JSON "
                           "files that eval.py --out wrote.") from None
@@ -146,13 +202,13 @@ def result_flags() -> dict[str, Any]:
     return {**{name: FLAGS[name].value for name in RESULT_FLAGS}, "batch_size": batch_size()}
 
 
-def build_policy(env_task: Any) -> tuple[Any, Any, Any, str | None]:
+def build_policy(env_task: Any, checkpoint: str | None) -> tuple[Any, Any, Any, str | None]:
     """-> (ManipulationEnv, BatchPolicy, the loaded Policy or None for a baseline, how its unnorm_key was chosen)
-    for the flags' policy."""
+    for `checkpoint`, or the flags' baseline policy where it is None."""
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
 
-    if not FLAGS.checkpoint:
+    if not checkpoint:
         env = ManipulationEnv(env_task, render_images=bool(FLAGS.videos))  # rendered only to be filmed
         policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
         return env, policy, None, None
@@ -163,9 +219,9 @@ def build_policy(env_task: Any) -> tuple[Any, Any, Any, str | None]:
         sample_steps=FLAGS.sample_steps, guidance_scale=FLAGS.guidance_scale, release_guidance=FLAGS.release_guidance,
         execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
         crop_area=FLAGS.crop_area)
-    unnorm_key, chosen_by = policy_loop.choose_unnorm_key(policy_loop.stored_statistics(FLAGS.checkpoint),
+    unnorm_key, chosen_by = policy_loop.choose_unnorm_key(policy_loop.stored_statistics(checkpoint),
                                                           FLAGS.suite, FLAGS.unnorm_key)
-    loaded = policy_loop.load_policy(FLAGS.checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
+    loaded = policy_loop.load_policy(checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
                                       attention=FLAGS.attention, gemms=FLAGS.gemms, graphs=FLAGS.graphs,
                                       unnorm_key=unnorm_key)
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
@@ -206,33 +262,65 @@ def check_rerun(record: dict, recorded_rows: list[dict], rows: list[dict], devic
     sys.exit(1)
 
 
-def main(argv: list[str]) -> None:
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """One policy over the runs of every delay of its latency plan, the delays in turn."""
+
+    name: str  # the checkpoint, or the baseline policy
+    env: Any
+    runs: list[dict]
+    plan: Any  # latency.LatencyPlan
+    latency_requested: bool  # --latency_steps or --latency_ms was given: the report shows success against latency
+    provenance: dict
+    records: list  # robustness.TrialResult of each delay's runs, one delay after the other
+    latency_steps: list[int]  # the delay of each record
+    digests: list[str]  # the actions_digest of each record
+    filmed: list[int]  # the runs filmed
+    films: dict  # delay -> the filmed runs' frames
+    elapsed: float  # seconds of rollouts, compilation included
+
+    def rows(self) -> list[dict]:
+        """trials.json's rows."""
+        from cronus_jax.evaluation.report import trial_rows
+
+        return trial_rows(self.records, self.digests, self.latency_steps)
+
+
+def latency_plan(env: Any, policy: Any, runs: list[dict], request: Any, record: dict | None) -> Any:
+    """The delays to run: a rerun's recorded ones (an `auto` delay as it was measured), else those of `request`,
+    measuring the policy's step on this machine for `auto`."""
+    from cronus_jax.evaluation import latency
+
+    if record and record.get("latency"):
+        return latency.LatencyPlan.from_dict(record["latency"])
+
+    def measure() -> float:
+        trial = {k: np.asarray(v)[[runs[0]["env_trial"]]] for k, v in env.task.trials.items()}
+        ms = latency.measure_step_ms(policy, latency.zero_state(env, trial))
+        print(f"policy step: {ms:.1f} ms here (median of {latency.TIMED_CALLS} compiled calls, batch 1)")
+        return ms
+
+    return latency.plan_latency(request, env.task.robot.control_hz, measure)
+
+
+def evaluate(env_task: Any, checkpoint: str | None, settings: list, request: Any, record: dict | None) -> Evaluation:
+    """`checkpoint` (or the flags' baseline) over the flags' runs, once per delay of the latency plan, every delay
+    meeting the same trials, disturbances and draws."""
     from cronus_jax import robustness
+    from cronus_jax.evaluation import latency
     from cronus_jax.evaluation.provenance import provenance_record
-    from cronus_jax.evaluation.report import summary_line, trial_rows, write_report
     from cronus_jax.sim import rollout
-    from cronus_jax.sim.tasks import SUITES, make_task
 
-    from absl import logging
-
-    logging.set_verbosity(logging.WARNING)  # orbax logs every restore at INFO
-    record, recorded_rows = read_record(FLAGS.rerun) if FLAGS.rerun else (None, None)
-    if record:
-        apply_record(record)
-    check_flags()
-    if FLAGS.suite not in SUITES:
-        raise ConfigError(f"--suite={FLAGS.suite!r}; expected one of {SUITES}.")
-    try:
-        settings = robustness.parse_settings(FLAGS.settings) if FLAGS.benchmark else [robustness.CLEAN]
-    except ValueError as e:
-        raise ConfigError(f"--settings={FLAGS.settings!r}: {e}") from None
-    env, policy, loaded, chosen_by = build_policy(make_task(FLAGS.suite))
-    model_name = FLAGS.checkpoint or FLAGS.policy
+    env, policy, loaded, chosen_by = build_policy(env_task, checkpoint)
+    name = checkpoint or FLAGS.policy
     runs = plan_runs(env, settings, FLAGS.trials_per_task, FLAGS.tasks)
+    plan = latency_plan(env, policy, runs, request, record)
     trial_ids = [robustness.trial_id(r["task"], r["setting"], r["episode"]) for r in runs]
-    flags_used = {**result_flags(), "unnorm_key": loaded.unnorm_key if loaded else FLAGS.unnorm_key}
+    flags_used = {**result_flags(), "checkpoint": checkpoint,
+                  "unnorm_key": loaded.unnorm_key if loaded else FLAGS.unnorm_key}
     provenance = provenance_record(suite=FLAGS.suite, trial_ids=trial_ids, seed=FLAGS.seed, flags=flags_used,
-                                   policy=loaded, checkpoint=FLAGS.checkpoint, unnorm_key_chosen_by=chosen_by)
+                                   policy=loaded, checkpoint=checkpoint, unnorm_key_chosen_by=chosen_by,
+                                   latency=plan.to_dict())
     if record:
         check_params(record, provenance)
     extra = None
@@ -243,37 +331,133 @@ def main(argv: list[str]) -> None:
     if FLAGS.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(runs), desc=f"{model_name} on {FLAGS.benchmark or FLAGS.suite}", unit="trial",
-                   file=sys.stderr)
+        bar = tqdm(total=len(runs) * len(plan.steps), desc=f"{name} on {FLAGS.benchmark or FLAGS.suite}",
+                   unit="trial", file=sys.stderr)
     filmed = pick_video_runs(runs, FLAGS.videos) if FLAGS.videos else []
     key = video_key(env, policy)
+    hold = latency.hold_action(env.controller.gripper_mode, env.action_size)
+    records, delays, digests, films = [], [], [], {}
     start = time.time()
-    result = rollout.run_suite(env, policy, seed=FLAGS.seed, batch_size=batch_size(),
-                               trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
-                               progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None,
-                               record=(key,) if filmed else (), record_runs=np.asarray(filmed) if filmed else None,
-                               keep_actions=True)
+    for d in plan.steps:
+        result = rollout.run_suite(env, latency.delayed(policy, d, hold), seed=FLAGS.seed, batch_size=batch_size(),
+                                   trial_ids=np.asarray([r["env_trial"] for r in runs]), extra=extra,
+                                   progress=bar.update if bar else None, max_steps=FLAGS.max_steps or None,
+                                   record=(key,) if filmed else (),
+                                   record_runs=np.asarray(filmed) if filmed else None, keep_actions=True)
+        records += trial_records(runs, result, FLAGS.seed, benchmark=bool(FLAGS.benchmark))
+        delays += [d] * len(runs)
+        digests += actions_digests(result)
+        if filmed:
+            films[d] = result[key]
     if bar:
         bar.close()
-    elapsed = time.time() - start
-    records = trial_records(runs, result, FLAGS.seed, benchmark=bool(FLAGS.benchmark))
-    digests = actions_digests(result)
-    line = summary_line(records)
-    print_table(json.loads(line))
-    print(f"{len(runs)} trials in {elapsed:.1f} s (including compilation), {60 * len(runs) / elapsed:.1f} trials/min")
+    return Evaluation(name=name, env=env, runs=runs, plan=plan, latency_requested=request is not None,
+                      provenance=provenance, records=records, latency_steps=delays, digests=digests, filmed=filmed,
+                      films=films, elapsed=time.time() - start)
+
+
+def print_evaluation(evaluation: Evaluation) -> None:
+    """The per-task table (one per delay where there are several) and the time the rollouts took."""
+    from cronus_jax.evaluation.report import by_latency, summary
+
+    groups = by_latency(evaluation.records, evaluation.latency_steps)
+    for d, records in groups.items():
+        if evaluation.latency_requested:
+            print(f"delay {d} control steps:")
+        print_table(summary(records))
+    n = len(evaluation.records)
+    print(f"{n} trials in {evaluation.elapsed:.1f} s (including compilation), {60 * n / evaluation.elapsed:.1f} "
+          "trials/min")
+
+
+def write_evaluation(evaluation: Evaluation, out: str) -> None:
+    """trials.json, summary.json, report.md, plots and the videos of `evaluation` in `out`."""
+    from cronus_jax.evaluation.report import write_report
+
+    suite = f"SimplerEnv-OR ({FLAGS.suite})" if FLAGS.benchmark else FLAGS.suite
+    paths = write_report(evaluation.records, out, title=f"{evaluation.name} on {suite}", model_name=evaluation.name,
+                         provenance=evaluation.provenance, actions_digests=evaluation.digests,
+                         latency_steps=evaluation.latency_steps,
+                         latency=evaluation.plan.to_dict() if evaluation.latency_requested else None)
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    for d, frames in evaluation.films.items():
+        prefix = f"delay{d}_" if len(evaluation.films) > 1 else ""
+        videos = write_videos(evaluation.env, evaluation.runs, evaluation.filmed, frames, out + "/videos",
+                              prefix=prefix, video_format=FLAGS.video_format)
+        print(f"wrote {', '.join(videos)}")
+
+
+def print_comparison(groups: list[dict]) -> None:
+    """The comparison table: success of a and b, their difference with its paired interval, McNemar's p."""
+    print(f"{'delay':>6} {'setting':<24}{'trials':>7}{'a':>8}{'b':>8}{'a - b':>8}  {'95% (paired)':<16}"
+          f"{'McNemar p':>10}")
+    for g in groups:
+        ci = f"[{100 * g['ci95'][0]:+.1f}, {100 * g['ci95'][1]:+.1f}]"
+        print(f"{g['latency_steps']:>6} {g['setting']:<24}{g['trials']:>7}{100 * g['a_success']:>7.1f}%"
+              f"{100 * g['b_success']:>7.1f}%{100 * g['difference']:>+8.1f}  {ci:<16}{g['mcnemar_p']:>10.3g}")
+
+
+def compare_checkpoints(env_task: Any, settings: list, request: Any) -> None:
+    """--compare A B: both evaluated on the same runs, delays, seed and disturbances; each one's report in
+    --out/a and --out/b, the paired comparison in --out."""
+    from cronus_jax.evaluation.compare import comparison_groups
+    from cronus_jax.evaluation.report import write_comparison
+
+    evaluations = []
+    for side, checkpoint in zip("ab", FLAGS.compare):
+        evaluation = evaluate(env_task, checkpoint, settings, request, None)
+        print(f"{side}: {checkpoint}")
+        print_evaluation(evaluation)
+        if FLAGS.out:
+            write_evaluation(evaluation, f"{FLAGS.out}/{side}")
+        evaluations.append(evaluation)
+    groups = comparison_groups(*(e.rows() for e in evaluations))
+    print_comparison(groups)
     if FLAGS.out:
-        title = f"{model_name} on {'SimplerEnv-OR (' + FLAGS.suite + ')' if FLAGS.benchmark else FLAGS.suite}"
-        paths = write_report(records, FLAGS.out, title=title, model_name=model_name, provenance=provenance,
-                             actions_digests=digests)
+        paths = write_comparison(groups, FLAGS.out, [e.name for e in evaluations],
+                                 [e.provenance for e in evaluations])
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
-        if filmed:
-            videos = write_videos(env, runs, filmed, result[key], FLAGS.out + "/videos",
-                                  video_format=FLAGS.video_format)
-            print(f"wrote {', '.join(videos)}")
+    print(json.dumps({"comparison": groups}, separators=(", ", ": ")))
+
+
+def main(argv: list[str]) -> None:
+    from cronus_jax import robustness
+    from cronus_jax.evaluation import latency
+    from cronus_jax.evaluation.report import summary_line
+    from cronus_jax.sim.tasks import SUITES, make_task
+
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)  # orbax logs every restore at INFO
+    if FLAGS.rerun and FLAGS.compare:
+        raise ConfigError("--rerun replays one recorded evaluation; drop --compare (a comparison's a/summary.json and "
+                          "b/summary.json each rerun one side).")
+    record, recorded_rows = read_record(FLAGS.rerun) if FLAGS.rerun else (None, None)
     if record:
-        check_rerun(record, recorded_rows, trial_rows(records, digests), provenance["device"])
-    print(line)
+        apply_record(record)
+    check_flags()
+    if FLAGS.suite not in SUITES:
+        raise ConfigError(f"--suite={FLAGS.suite!r}; expected one of {SUITES}.")
+    try:
+        settings = robustness.parse_settings(FLAGS.settings) if FLAGS.benchmark else [robustness.CLEAN]
+    except ValueError as e:
+        raise ConfigError(f"--settings={FLAGS.settings!r}: {e}") from None
+    request = latency.parse_latency(FLAGS.latency_steps, FLAGS.latency_ms)
+    if FLAGS.compare and request is not None and latency.AUTO in (request.ms or ()):
+        raise ConfigError(f"--latency_ms={','.join(FLAGS.latency_ms)} with --compare: both checkpoints run at the "
+                          "same delays; expected milliseconds or --latency_steps, not auto.")
+    if FLAGS.compare:
+        compare_checkpoints(make_task(FLAGS.suite), settings, request)
+        return
+    evaluation = evaluate(make_task(FLAGS.suite), FLAGS.checkpoint, settings, request, record)
+    print_evaluation(evaluation)
+    if FLAGS.out:
+        write_evaluation(evaluation, FLAGS.out)
+    if record:
+        check_rerun(record, recorded_rows, evaluation.rows(), evaluation.provenance["device"])
+    print(summary_line(evaluation.records, evaluation.latency_steps))
 
 
 if __name__ == "__main__":
+    sys.argv = compare_argv(sys.argv)
     run(main)

@@ -1,6 +1,6 @@
 """A trained policy in the rollout loop: equality with the serving Policy, chunked execution, history resets,
-identical disturbed frames for different policies, the gripper post-processing, and eval.py end to end, rerun
-from its record."""
+identical disturbed frames for different policies, the gripper post-processing, and eval.py end to end at two
+delays, rerun from its record and compared with itself."""
 
 import dataclasses
 import json
@@ -223,38 +223,50 @@ def test_bad_inference_settings_are_refused():
 
 @pytest.mark.slow
 def test_eval_cli_runs_the_benchmark_with_a_trained_workdir_and_reruns_it(tiny_workdir, tmp_path):
-    """eval.py --checkpoint <workdir> --benchmark simplerenv_or, cut short: report, plots, video, JSON line, the
-    provenance record; then --rerun from its summary.json reproduces every trial, and stops on a record that
-    differs (one trial's actions, or the parameters)."""
+    """eval.py --checkpoint <workdir> --benchmark simplerenv_or --latency_steps 0,1, cut short: report, success
+    against latency, videos, JSON line, the provenance record; then --rerun from its summary.json reproduces every
+    trial at both delays, and stops on a record that differs (one trial's actions, or the parameters); then
+    --compare of the workdir with itself runs both sides on the very trials of the first run."""
     out = tmp_path / "or"
     relative = os.path.relpath(tiny_workdir, ROOT)  # as a user types it (orbax itself needs absolute paths)
-    cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, "--benchmark", "simplerenv_or",
-           "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate", "--trials_per_task", "2",
-           "--max_steps", "4", "--batch_size", "4", "--out", str(out), "--videos", "1", "--video_format", "gif",
-           "--gemms", "cublaslt", "--graphs", "concurrent", "--progress=false"]
+    shared = ["--benchmark", "simplerenv_or", "--settings", "clean,full_occlusion:1:1", "--tasks", "carrot_on_plate",
+              "--trials_per_task", "2", "--max_steps", "4", "--batch_size", "4", "--videos", "1", "--video_format",
+              "gif", "--gemms", "cublaslt", "--graphs", "concurrent", "--progress=false"]
+    cmd = [sys.executable, str(ROOT / "eval.py"), "--checkpoint", relative, *shared, "--latency_steps", "0,1",
+           "--out", str(out)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1200, cwd=ROOT,
                           env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert done.returncode == 0, done.stderr[-3000:]
-    summary = json.loads(done.stdout.strip().splitlines()[-1])
-    assert summary["carrot_on_plate"]["trials"] == 2 and "simplerenv_or" in summary
+    by_latency = json.loads(done.stdout.strip().splitlines()[-1])["by_latency"]
+    assert list(by_latency) == ["0", "1"]
+    assert all(s["carrot_on_plate"]["trials"] == 2 and "simplerenv_or" in s for s in by_latency.values())
     trials = json.loads((out / "trials.json").read_text())
-    assert sorted({t["setting"] for t in trials}) == ["clean", "full_occlusion@1:1"] and len(trials) == 4
-    for name in ("report.md", "summary.json", "sr_by_setting.png", "r_score_by_setting.png"):
+    assert [t["latency_steps"] for t in trials] == [0] * 4 + [1] * 4
+    assert sorted({t["setting"] for t in trials}) == ["clean", "full_occlusion@1:1"] and len(trials) == 8
+    assert [t["trial_id"] for t in trials[:4]] == [t["trial_id"] for t in trials[4:]]  # every delay, the same trials
+    for name in ("report.md", "summary.json", "success_by_latency.png"):
         assert (out / name).stat().st_size > 0
-    assert len(list((out / "videos").glob("*.gif"))) == 1
+    assert sorted(p.name[:7] for p in (out / "videos").glob("*.gif")) == ["delay0_", "delay1_"]
     bad = subprocess.run(cmd[:2] + ["--checkpoint", str(tmp_path / "missing")], capture_output=True, text=True,
                          timeout=300)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].startswith("error: --checkpoint=")
 
-    record = json.loads((out / "summary.json").read_text())["provenance"]
+    saved = json.loads((out / "summary.json").read_text())
+    record = saved["provenance"]
     assert record["checkpoint"] == os.path.abspath(tiny_workdir) and record["suite"] == "widowx_bridge"
-    assert record["trial_ids"] == [t["trial_id"] for t in trials] and record["seed"] == 0
+    assert record["trial_ids"] == [t["trial_id"] for t in trials[:4]] and record["seed"] == 0
     assert record["params_digest"] == params_digest(Policy.from_workdir(tiny_workdir).params)
     assert record["flags"]["batch_size"] == 4 and record["flags"]["gemms"] == "cublaslt"
+    assert record["flags"]["latency_steps"] == ["0", "1"] and record["latency"]["latency_steps"] == [0, 1]
+    assert record["latency"]["control_period_ms"] == 200.0  # WidowX's 5 Hz
+    assert [(r["latency_steps"], r["setting"], r["trials"]) for r in saved["latency"]["success_by_latency"]] == [
+        (0, "clean", 2), (0, "full_occlusion@1:1", 2), (1, "clean", 2), (1, "full_occlusion@1:1", 2)]
     assert all(len(t["actions_digest"]) == 64 for t in trials) and trials[0]["actions_digest"] != trials[1][
         "actions_digest"]
+    assert trials[0]["actions_digest"] != trials[4]["actions_digest"]  # the same trial, its actions one step late
     report = (out / "report.md").read_text()
-    assert "## Provenance" in report and record["params_digest"] in report and "R-Score 95% (bootstrap)" in report
+    assert "## Provenance" in report and record["params_digest"] in report and "## Success against latency" in report
+    assert "## Delay 1: 95% intervals of every SR and R-Score" in report
 
     def rerun(directory):
         return subprocess.run([sys.executable, str(ROOT / "eval.py"), "--rerun", str(directory / "summary.json"),
@@ -263,7 +275,7 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir_and_reruns_it(tiny_w
 
     again = rerun(out)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert f"rerun of {out / 'summary.json'}: all 4 trials match the record" in again.stdout
+    assert f"rerun of {out / 'summary.json'}: all 8 trials match the record" in again.stdout
     other_weights = tmp_path / "other_weights"
     shutil.copytree(out, other_weights)
     (other_weights / "summary.json").write_text(json.dumps({"provenance": {**record, "params_digest": "0" * 64}}))
@@ -275,13 +287,43 @@ def test_eval_cli_runs_the_benchmark_with_a_trained_workdir_and_reruns_it(tiny_w
     other_actions = tmp_path / "other_actions"
     shutil.copytree(out, other_actions)
     altered = [dict(t) for t in trials]
-    altered[1]["actions_digest"] = "f" * 64
+    altered[5]["actions_digest"] = "f" * 64
     (other_actions / "trials.json").write_text(json.dumps(altered))
     differs = rerun(other_actions)
     assert differs.returncode == 1
     assert differs.stderr.strip().splitlines()[-1] == (
-        f"error: --rerun={other_actions / 'summary.json'}: trial {trials[1]['trial_id']} differs in actions_digest: "
-        f"{'f' * 64} in the record, {trials[1]['actions_digest']} now.")
+        f"error: --rerun={other_actions / 'summary.json'}: trial {trials[5]['trial_id']} at delay 1 differs in "
+        f"actions_digest: {'f' * 64} in the record, {trials[5]['actions_digest']} now.")
+
+    compared = tmp_path / "compared"
+    both = subprocess.run([sys.executable, str(ROOT / "eval.py"), "--compare", relative, str(tiny_workdir), *shared,
+                           "--out", str(compared)], capture_output=True, text=True, timeout=900, cwd=ROOT,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert both.returncode == 0, both.stderr[-3000:]
+    groups = json.loads(both.stdout.strip().splitlines()[-1])["comparison"]
+    assert [(g["setting"], g["trials"]) for g in groups] == [("clean", 2), ("full_occlusion@1:1", 2), ("all", 4)]
+    assert all(g["difference"] == 0.0 and g["ci95"] == [0.0, 0.0] and g["mcnemar_p"] == 1.0 for g in groups)
+    sides = [json.loads((compared / side / "trials.json").read_text()) for side in "ab"]
+    first = [t["actions_digest"] for t in trials[:4]]
+    assert [t["actions_digest"] for t in sides[0]] == [t["actions_digest"] for t in sides[1]] == first
+    comparison = json.loads((compared / "summary.json").read_text())
+    assert [comparison[side]["provenance"]["params_digest"] for side in "ab"] == [record["params_digest"]] * 2
+    assert comparison["a"]["provenance"]["flags"]["checkpoint"] == relative
+    assert "McNemar p (exact)" in (compared / "report.md").read_text()
+
+
+def test_compare_takes_two_paths_after_one_flag_and_names_a_missing_one(tmp_path):
+    """`eval.py --compare A B` reaches the check of both paths, which stops on a missing one in one sentence before
+    anything loads."""
+    (tmp_path / "config.json").write_text("{}")  # a bundle, as far as the check of the path goes
+    missing = tmp_path / "missing"
+    done = subprocess.run([sys.executable, str(ROOT / "eval.py"), "--compare", str(tmp_path), str(missing),
+                           "--progress=false"], capture_output=True, text=True, timeout=300, cwd=ROOT,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1] == (
+        f"error: --compare={missing}: no such file or directory; expected an exported bundle, a converted checkpoint "
+        "or a training workdir.")
 
 
 class FrameState(NamedTuple):

@@ -1,6 +1,7 @@
 """Evaluation results one can trust: 95% intervals against independent references, the digests of parameters,
-statistics and executed actions, the provenance record, and the trial-by-trial comparison a rerun makes.
-(The rerun itself runs in tests/test_eval_loop.py, beside the evaluation it repeats.)"""
+statistics and executed actions, the provenance record, the trial-by-trial comparison a rerun makes, and the paired
+comparison of two policies (McNemar's exact test against scipy). (The rerun and eval.py --compare themselves run in
+tests/test_eval_loop.py, beside the evaluation they repeat.)"""
 
 import hashlib
 import importlib.metadata
@@ -14,8 +15,8 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-from cronus_jax.evaluation import intervals, provenance, sweep
-from cronus_jax.evaluation.report import scores_with_intervals, task_success, write_report
+from cronus_jax.evaluation import compare, intervals, provenance, sweep
+from cronus_jax.evaluation.report import scores_with_intervals, task_success, write_comparison, write_report
 from cronus_jax.robustness import schedules as S
 from cronus_jax.robustness.scores import TrialResult
 from cronus_jax.sim import rollout
@@ -172,3 +173,64 @@ def test_first_difference_names_the_first_trial_that_does_not_match():
     extra = rows + [{"trial_id": "a|clean|2", "success": True, "actions_digest": "4"}]
     assert provenance.first_difference(rows, extra) == "trial a|clean|2 ran again but is not in the record"
 
+    at_delay = [{**row, "latency_steps": 2} for row in rows]  # a latency sweep runs each trial once per delay
+    assert provenance.first_difference(rows + at_delay, at_delay + rows) is None
+    assert provenance.first_difference(rows + at_delay, rows + [at_delay[0]]) == (
+        "trial a|clean|1 at delay 2 of the record was not run again")
+
+
+def test_mcnemar_exact_test_matches_scipy():
+    rng = np.random.default_rng(0)
+    for a_only, b_only in [(0, 0), (1, 0), (0, 1), (3, 7), (5, 5), (10, 2), (0, 12), (40, 61), (200, 240)]:
+        concordant = rng.integers(0, 2, 9).astype(bool)  # pairs both policies agree on leave the test as it is
+        a = np.concatenate([np.ones(a_only), np.zeros(b_only), concordant]).astype(bool)
+        b = np.concatenate([np.zeros(a_only), np.ones(b_only), concordant]).astype(bool)
+        order = rng.permutation(len(a))
+        test = intervals.mcnemar_exact(a[order], b[order])
+        expected = binomtest(a_only, a_only + b_only, 0.5).pvalue if a_only + b_only else 1.0
+        assert (test["a_only"], test["b_only"]) == (a_only, b_only)
+        assert test["p_value"] == pytest.approx(expected, rel=1e-12, abs=1e-300)
+    with pytest.raises(ValueError, match="expected two 1-D arrays of one length"):
+        intervals.mcnemar_exact(np.ones(3, bool), np.ones(4, bool))
+
+
+def _rows(successes, setting="clean", delay=0):
+    return [{"trial_id": f"carrot|{setting}|{e}", "setting": setting, "success": bool(s), "latency_steps": delay}
+            for e, s in enumerate(successes)]
+
+
+def test_a_comparison_pairs_every_trial_with_itself(tmp_path):
+    a_clean, b_clean = [1, 1, 1, 1, 0, 1, 1, 0], [1, 0, 0, 1, 0, 0, 1, 0]
+    a_occluded, b_occluded = [0, 1, 0, 0], [0, 0, 1, 1]
+    rows_a = _rows(a_clean) + _rows(a_occluded, "full_occlusion@1:1")
+    rows_b = list(reversed(_rows(b_clean) + _rows(b_occluded, "full_occlusion@1:1")))  # paired by id, not order
+    groups = compare.comparison_groups(rows_a, rows_b)
+    assert [(g["setting"], g["trials"]) for g in groups] == [("clean", 8), ("full_occlusion@1:1", 4), ("all", 12)]
+    clean = groups[0]
+    a, b = np.asarray(a_clean, bool), np.asarray(b_clean, bool)
+    assert clean["a_success"] == 0.75 and clean["b_success"] == 0.375
+    assert {k: clean[k] for k in ("difference", "ci95")} == intervals.paired_difference(a, b)
+    assert (clean["a_only"], clean["b_only"]) == (3, 0)
+    assert clean["mcnemar_p"] == pytest.approx(binomtest(3, 3, 0.5).pvalue)
+    wilson = binomtest(6, 8).proportion_ci(method="wilson")
+    np.testing.assert_allclose(clean["a_ci95"], [wilson.low, wilson.high], atol=1e-9)
+    assert groups[2]["a_only"] == 4 and groups[2]["b_only"] == 2  # every setting's discordant pairs together
+
+    delayed = compare.comparison_groups(_rows(a_clean) + _rows(a_clean, delay=2),
+                                        _rows(b_clean) + _rows(a_clean, delay=2))
+    assert [(g["latency_steps"], g["difference"], g["mcnemar_p"]) for g in delayed][1] == (2, 0.0, 1.0)
+    with pytest.raises(ValueError, match=r"trial carrot\|clean\|7 at delay 0 ran only for a; expected both"):
+        compare.comparison_groups(_rows(a_clean), _rows(b_clean)[:-1])
+
+    records = [provenance.provenance_record(suite="widowx_bridge", trial_ids=[], seed=0, flags={"checkpoint": name})
+               for name in ("runs/one", "runs/two")]
+    paths = write_comparison(groups, tmp_path, ["runs/one", "runs/two"], records)
+    saved = json.loads(paths["summary"].read_text())
+    assert saved["comparison"]["groups"] == json.loads(json.dumps(groups))
+    assert saved["a"]["provenance"]["flags"] == {"checkpoint": "runs/one"} and saved["b"]["name"] == "runs/two"
+    markdown = paths["markdown"].read_text()
+    low, high = clean["ci95"]
+    assert (f"| clean | 8 | 75.0 [{100 * clean['a_ci95'][0]:.1f}, {100 * clean['a_ci95'][1]:.1f}] | 37.5 "
+            f"[{100 * clean['b_ci95'][0]:.1f}, {100 * clean['b_ci95'][1]:.1f}] | +37.5 | [{100 * low:.1f}, "
+            f"{100 * high:.1f}] | 3 / 0 | {clean['mcnemar_p']:.3g} |") in markdown
+    assert "## Provenance of a (runs/one)" in markdown and "## Provenance of b (runs/two)" in markdown

@@ -1,5 +1,6 @@
 """95% intervals of evaluation numbers: Wilson score intervals for success rates, percentile bootstraps over
-trials for R-Scores and paired differences. eval.py's report and the closed-loop experiment use these."""
+trials for R-Scores and paired differences, and McNemar's exact test of two policies on the same trials. eval.py's
+report and comparison and the closed-loop experiment use these."""
 
 from __future__ import annotations
 
@@ -78,5 +79,18 @@ def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0, draws: int = 
     return {"difference": float(diff.mean()), "ci95": ci95}
 
 
-__all__ = ["BOOTSTRAP_DRAWS", "Outcomes", "Z95", "outcome_cells", "paired_difference", "r_score_interval", "rate",
-           "trial_count", "wilson_interval"]
+def mcnemar_exact(a: np.ndarray, b: np.ndarray) -> dict[str, float | int]:
+    """McNemar's exact test of paired successes a, b (bool, the same trials): of the n discordant pairs, `a_only`
+    succeeded for a alone and `b_only` for b alone; under equal success probabilities a_only ~ Binomial(n, 1/2),
+    and the two-sided p-value is min(1, 2 P(X <= min(a_only, b_only))) (1 without discordant pairs)."""
+    a, b = np.asarray(a, bool), np.asarray(b, bool)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired outcomes of shapes {a.shape} and {b.shape}; expected two 1-D arrays of one length.")
+    a_only, b_only = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    n = a_only + b_only
+    tail = sum(math.comb(n, i) for i in range(min(a_only, b_only) + 1)) / 2 ** n  # exact integers, one rounding
+    return {"a_only": a_only, "b_only": b_only, "p_value": min(1.0, 2.0 * tail)}
+
+
+__all__ = ["BOOTSTRAP_DRAWS", "Outcomes", "Z95", "mcnemar_exact", "outcome_cells", "paired_difference",
+           "r_score_interval", "rate", "trial_count", "wilson_interval"]

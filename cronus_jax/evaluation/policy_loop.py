@@ -135,18 +135,18 @@ def learned_policy(policy: Policy, env: Any, camera: str | None = None) -> Batch
                        params=policy.params, compiler_options=policy.compiler_options)
 
 
-def checkpoint_kind(path: str) -> str:
+def checkpoint_kind(path: str, flag: str = "--checkpoint") -> str:
     """"bundle" (config.json: an exported bundle or a converted checkpoint) or "workdir" (checkpoints/: a training
-    workdir) for `--checkpoint=path`; a ConfigError for anything else."""
+    workdir) for `path` as `flag` gave it; a ConfigError naming `flag` for anything else."""
     root = Path(path)
     if not root.exists():
-        raise ConfigError(f"--checkpoint={path}: no such file or directory; expected an exported bundle, a "
+        raise ConfigError(f"{flag}={path}: no such file or directory; expected an exported bundle, a "
                           "converted checkpoint or a training workdir.")
     if (root / "config.json").is_file():
         return "bundle"
     if (root / "checkpoints").is_dir():
         return "workdir"
-    raise ConfigError(f"--checkpoint={path} holds neither config.json (a bundle or converted checkpoint) nor "
+    raise ConfigError(f"{flag}={path} holds neither config.json (a bundle or converted checkpoint) nor "
                       "checkpoints/ (a training workdir).")
 
 

@@ -95,11 +95,14 @@ def policy_description(policy: Any) -> dict[str, Any]:
 
 def provenance_record(*, suite: str, trial_ids: Sequence[str], seed: int, flags: Mapping[str, Any],
                       policy: Any = None, checkpoint: str | None = None,
-                      unnorm_key_chosen_by: str | None = None) -> dict[str, Any]:
+                      unnorm_key_chosen_by: str | None = None, latency: Mapping[str, Any] | None = None
+                      ) -> dict[str, Any]:
     """The record of one evaluation: the checkpoint (absolute path) and `policy_description` of its loaded
     `Policy` (None fields for a scripted baseline), how the statistics' key was chosen ("flag", "suite", "only
     dataset", or None without statistics), the seed, the suite and its trial ids in run order, `flags` (every
-    setting the run was made with, as the command took them), `software_versions` and `device_description`."""
+    setting the run was made with, as the command took them), `latency` (the delays it ran, as
+    `latency.LatencyPlan.to_dict()` gives them, a measured step time included), `software_versions` and
+    `device_description`."""
     described = policy_description(policy) if policy is not None else {
         "params_digest": None, "params_dtype": None, "unnorm_key": None, "statistics_digest": None, "inference": None}
     return {"checkpoint": None if checkpoint is None else os.path.abspath(checkpoint),
@@ -107,24 +110,37 @@ def provenance_record(*, suite: str, trial_ids: Sequence[str], seed: int, flags:
             "unnorm_key": described["unnorm_key"], "unnorm_key_chosen_by": unnorm_key_chosen_by,
             "statistics_digest": described["statistics_digest"], "seed": int(seed),
             "inference": described["inference"], "suite": suite, "flags": dict(flags),
-            "software": software_versions(), "device": device_description(), "trial_ids": list(trial_ids)}
+            "latency": None if latency is None else dict(latency), "software": software_versions(), "device": device_description(), "trial_ids": list(trial_ids)}
+
+
+def run_key(row: Mapping[str, Any]) -> tuple[str, int]:
+    """What names one run of a trials.json row: its trial id and its delay in control steps (0 where the row
+    records none), since a latency sweep runs every trial once per delay."""
+    return row["trial_id"], int(row.get("latency_steps", 0))
+
+
+def _run_name(key: tuple[str, int]) -> str:
+    trial, delay = key
+    return f"trial {trial}" + (f" at delay {delay}" if delay else "")
 
 
 def first_difference(recorded: Sequence[Mapping[str, Any]], rerun: Sequence[Mapping[str, Any]]) -> str | None:
-    """The clause naming the first trial (in the record's order) whose success or actions_digest a rerun does not
-    reproduce, or that only one of the two ran; None when both ran the same trials with the same results."""
-    by_id = {row["trial_id"]: row for row in rerun}
+    """The clause naming the first run (in the record's order; a trial at a delay) whose success or
+    actions_digest a rerun does not reproduce, or that only one of the two ran; None when both ran the same runs
+    with the same results."""
+    by_key = {run_key(row): row for row in rerun}
     for row in recorded:
-        again = by_id.get(row["trial_id"])
+        again = by_key.get(run_key(row))
         if again is None:
-            return f"trial {row['trial_id']} of the record was not run again"
+            return f"{_run_name(run_key(row))} of the record was not run again"
         for key in ("success", "actions_digest"):
             if row.get(key) != again.get(key):
-                return f"trial {row['trial_id']} differs in {key}: {row.get(key)} in the record, {again.get(key)} now"
-    recorded_ids = {row["trial_id"] for row in recorded}
-    extra = next((row["trial_id"] for row in rerun if row["trial_id"] not in recorded_ids), None)
-    return None if extra is None else f"trial {extra} ran again but is not in the record"
+                return (f"{_run_name(run_key(row))} differs in {key}: {row.get(key)} in the record, "
+                        f"{again.get(key)} now")
+    recorded_keys = {run_key(row) for row in recorded}
+    extra = next((run_key(row) for row in rerun if run_key(row) not in recorded_keys), None)
+    return None if extra is None else f"{_run_name(extra)} ran again but is not in the record"
 
 
 __all__ = ["actions_digest", "device_description", "first_difference", "params_digest", "policy_description",
-           "provenance_record", "software_versions", "statistics_digest"]
+           "provenance_record", "run_key", "software_versions", "statistics_digest"]

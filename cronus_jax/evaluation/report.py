@@ -15,6 +15,13 @@
 * ``success_by_task.png`` (clean trials when there are any) and, for SimplerEnv-OR,
   ``sr_by_setting.png`` and ``r_score_by_setting.png``.
 
+Results of several latencies (``latency_steps``: each result's delay in control steps, ``latency``: the evaluation's
+``LatencyPlan.to_dict()``) add ``latency_steps`` to every trial row and ``latency`` (with ``success_by_latency``, the
+success of every delay and setting with its Wilson interval) to summary.json, and a "Success against latency" table to
+report.md; where the delays are several, summary.json holds each delay's summary under ``by_latency``, report.md each
+delay's tables, and ``success_by_latency.png`` replaces the other plots. ``write_comparison`` writes the report of two
+policies on the same trials (``compare.comparison_groups``).
+
 A result set counts as SimplerEnv-OR as soon as one trial is disturbed. Rates in Markdown and plots are
 percentages; :func:`summary` gives per-task rates as fractions in [0, 1] and the robustness block in
 percent (the R-Score's own scale).
@@ -30,13 +37,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from cronus_jax.evaluation.intervals import r_score_interval, trial_count, wilson_interval
+from cronus_jax.evaluation.intervals import BOOTSTRAP_DRAWS, r_score_interval, trial_count, wilson_interval
 from cronus_jax.robustness.schedules import CATEGORIES, DISTURBANCE_TYPES, RATIO_LABEL, RATIOS
 from cronus_jax.robustness.scores import TrialResult, benchmark_scores, task_rates
 
 __all__ = ["TrialResult", "is_benchmark", "headline_trials", "summary", "summary_line", "task_success",
            "scores_with_intervals", "markdown_report", "write_report", "plot_task_rates", "plot_benchmark",
-           "write_video", "read_trials"]
+           "write_video", "read_trials", "by_latency", "success_by_latency", "write_comparison"]
 
 DASH = "–"
 
@@ -82,9 +89,23 @@ def summary(results: Sequence[TrialResult]) -> dict[str, Any]:
     return out
 
 
-def summary_line(results: Sequence[TrialResult]) -> str:
-    """:func:`summary` as one line of JSON."""
-    return json.dumps(summary(results), separators=(", ", ": "))
+def by_latency(results: Sequence[TrialResult], latency_steps: Sequence[int] | None) -> dict[int, list[TrialResult]]:
+    """{delay: its results} in order of first appearance; every result at delay 0 where `latency_steps` is None."""
+    if latency_steps is None:
+        return {0: list(results)}
+    if len(latency_steps) != len(results):
+        raise ValueError(f"{len(latency_steps)} latencies for {len(results)} trials; expected one per trial.")
+    groups: dict[int, list[TrialResult]] = {}
+    for r, d in zip(results, latency_steps):
+        groups.setdefault(int(d), []).append(r)
+    return groups
+
+
+def summary_line(results: Sequence[TrialResult], latency_steps: Sequence[int] | None = None) -> str:
+    """:func:`summary` as one line of JSON; for several delays ``{"by_latency": {"<delay>": summary}}``."""
+    groups = by_latency(results, latency_steps)
+    line = summary(results) if len(groups) == 1 else {"by_latency": {str(d): summary(rs) for d, rs in groups.items()}}
+    return json.dumps(line, separators=(", ", ": "))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -265,14 +286,60 @@ def benchmark_sections(scores: dict[str, Any], model_name: str) -> list[str]:
             "A setting's per-task SRs and their intervals are in the table below."]
 
 
+def success_by_latency(results: Sequence[TrialResult], latency_steps: Sequence[int] | None) -> list[dict[str, Any]]:
+    """Per delay, then per setting: the trials, their successes, the success rate over them (0-1) and its 95%
+    Wilson interval. Every delay ran the same trials, so the rows of one setting differ by the delay alone."""
+    rows = []
+    for d, rs in by_latency(_check_results(results), latency_steps).items():
+        for setting, tasks in outcomes_by_setting(rs).items():
+            s = np.concatenate(list(tasks.values()))
+            rows.append({"latency_steps": d, "setting": setting.name, "trials": len(s), "successes": int(s.sum()),
+                         "success": float(s.mean()), "ci95": list(wilson_interval(int(s.sum()), len(s)))})
+    return rows
+
+
+def _asked_latency(latency: dict[str, Any], d: int) -> str:
+    """How delay d was asked for: in milliseconds, as `auto` (with the measured time), or in steps."""
+    asked = dict(zip(latency["latency_steps"], latency["latency_ms"] or []))
+    if d not in asked:
+        return DASH
+    return f"auto ({latency['measured_step_ms']:.3g})" if asked[d] == "auto" else f"{asked[d]:g}"
+
+
+def latency_table(rows: Sequence[dict[str, Any]], latency: dict[str, Any]) -> str:
+    """`success_by_latency` rows as Markdown: delay (steps, and ms where asked in ms), setting where several."""
+    several = len({r["setting"] for r in rows}) > 1
+    ms = latency["latency_ms"] is not None
+    lines = [[str(r["latency_steps"])] + ([_asked_latency(latency, r["latency_steps"])] if ms else [])
+             + ([r["setting"]] if several else [])
+             + [str(r["trials"]), _pct(100 * r["success"]), _interval(r["ci95"], 100)] for r in rows]
+    header = (["delay (steps)"] + (["latency (ms)"] if ms else []) + (["setting"] if several else [])
+              + ["trials", "success (%)", "success 95% (Wilson)"])
+    return _table(header, lines)
+
+
+def latency_section(rows: Sequence[dict[str, Any]], latency: dict[str, Any]) -> list[str]:
+    """The "Success against latency" part of the report, as Markdown lines."""
+    measured = latency.get("measured_step_ms")
+    note = (f" The policy's compiled step took {measured:.3g} ms here (median of timed calls at batch 1), "
+            "which `auto` turned into its delay." if measured is not None else "")
+    return ["", "## Success against latency", "", latency_table(rows, latency), "",
+            "The action computed from the frame of step t takes effect at step t + delay, delay = ceil(latency / "
+            f"control period), the control period being {latency['control_period_ms']:.1f} ms; until the first "
+            "action of an episode arrives the robot holds still with its gripper as it starts. Ensemble execution "
+            "executes each step's action that much later; chunk execution executes a chunk's action i at its "
+            "frame's step + delay + i, continuing the previous chunk meanwhile. Every delay runs the same trials; "
+            "success is over each row's trials, with its 95% Wilson interval." + note]
+
+
 def _inline(value: Any) -> str:
     return f"`{json.dumps(value, default=_json_default)}`" if isinstance(value, (dict, list)) else f"`{value}`"
 
 
-def provenance_section(record: dict[str, Any]) -> list[str]:
-    """The provenance record (``provenance.provenance_record``) as Markdown lines: one item per entry, the
-    trial ids folded away."""
-    lines = ["", "## Provenance", ""]
+def provenance_section(record: dict[str, Any], heading: str = "Provenance") -> list[str]:
+    """The provenance record (``provenance.provenance_record``) as Markdown lines under `heading`: one item per
+    entry, the trial ids folded away."""
+    lines = ["", f"## {heading}", ""]
     lines += [f"- {key}: {_inline(value)}" for key, value in record.items() if key != "trial_ids"]
     ids = record.get("trial_ids") or []
     if ids:
@@ -282,14 +349,29 @@ def provenance_section(record: dict[str, Any]) -> list[str]:
 
 
 def markdown_report(results: Sequence[TrialResult], title: str = "Evaluation", model_name: str = "this model",
-                    provenance: dict[str, Any] | None = None) -> str:
-    """The whole report: the SimplerEnv-OR tables and intervals (if any trial is disturbed), then success by
-    task, then the provenance when given."""
+                    provenance: dict[str, Any] | None = None, latency_steps: Sequence[int] | None = None,
+                    latency: dict[str, Any] | None = None) -> str:
+    """The whole report: success against latency when `latency` is given, the SimplerEnv-OR tables and intervals
+    (if any trial is disturbed), then success by task, then the provenance when given. For several delays, each
+    delay's success by task (and, for SimplerEnv-OR, its table of intervals) replaces the single tables."""
     results = _check_results(results)
-    parts = [f"# {title}", "", f"{len(results)} trials."]
-    if is_benchmark(results):
-        parts += benchmark_sections(scores_with_intervals(results), model_name)
-    parts += ["", "## Success by task", "", task_table(results)]
+    groups = by_latency(results, latency_steps)
+    parts = [f"# {title}", ""]
+    if len(groups) == 1:
+        parts.append(f"{len(results)} trials.")
+    else:
+        parts.append(f"{len(results)} trials: {len(results) // len(groups)} at each of {len(groups)} delays.")
+    if latency:
+        parts += latency_section(success_by_latency(results, latency_steps), latency)
+    if len(groups) == 1:
+        if is_benchmark(results):
+            parts += benchmark_sections(scores_with_intervals(results), model_name)
+        parts += ["", "## Success by task", "", task_table(results)]
+    for d, rs in groups.items() if len(groups) > 1 else ():
+        parts += ["", f"## Delay {d}: success by task", "", task_table(rs)]
+        if is_benchmark(rs):
+            parts += ["", f"## Delay {d}: 95% intervals of every SR and R-Score", "",
+                      intervals_table(scores_with_intervals(rs))]
     if provenance:
         parts += provenance_section(provenance)
     return "\n".join(parts) + "\n"
@@ -355,6 +437,25 @@ def plot_benchmark(scores: dict[str, Any], out_dir: str | Path) -> dict[str, Pat
     return paths
 
 
+def plot_success_by_latency(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Success (%) against the delay in control steps, one line per setting, with 95% Wilson intervals."""
+    fig = _figure(5.0, 3.5)
+    ax = fig.add_subplot()
+    for setting in dict.fromkeys(r["setting"] for r in rows):
+        mine = [r for r in rows if r["setting"] == setting]
+        delays = [r["latency_steps"] for r in mine]
+        rates = np.asarray([100 * r["success"] for r in mine])
+        bounds = np.asarray([[100 * b for b in r["ci95"]] for r in mine]).T
+        ax.errorbar(delays, rates, yerr=np.abs(bounds - rates), marker="o", capsize=3, label=setting)
+    ax.set_xlabel("delay (control steps)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -383,40 +484,103 @@ def _jsonable_scores(scores: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(scores, default=_json_default))
 
 
-def trial_rows(results: Sequence[TrialResult], actions_digests: Sequence[str] | None = None) -> list[dict[str, Any]]:
-    """trials.json's rows: each result's dict, with its ``actions_digest`` where digests are given (one per result)."""
+def trial_rows(results: Sequence[TrialResult], actions_digests: Sequence[str] | None = None,
+               latency_steps: Sequence[int] | None = None) -> list[dict[str, Any]]:
+    """trials.json's rows: each result's dict, with its ``actions_digest`` where digests are given and its
+    ``latency_steps`` where delays are given (one per result)."""
     rows = [r.to_dict() for r in results]
-    if actions_digests is None:
-        return rows
-    if len(actions_digests) != len(rows):
-        raise ValueError(f"{len(actions_digests)} actions digests for {len(rows)} trials; expected one per trial.")
-    return [{**row, "actions_digest": digest} for row, digest in zip(rows, actions_digests)]
+    for name, values in (("actions_digest", actions_digests), ("latency_steps", latency_steps)):
+        if values is None:
+            continue
+        if len(values) != len(rows):
+            raise ValueError(f"{len(values)} values of {name} for {len(rows)} trials; expected one per trial.")
+        rows = [{**row, name: value} for row, value in zip(rows, values)]
+    return rows
+
+
+def _results_payload(results: list[TrialResult]) -> dict[str, Any]:
+    """summary.json's numbers of one set of results: summary, task_success and, for SimplerEnv-OR, its scores."""
+    payload: dict[str, Any] = {"summary": summary(results), "task_success": task_success(results)}
+    if is_benchmark(results):
+        payload["simplerenv_or"] = _jsonable_scores(scores_with_intervals(results))
+    return payload
 
 
 def write_report(results: Sequence[TrialResult], out_dir: str | Path, title: str = "Evaluation",
                  model_name: str = "this model", plots: bool = True, provenance: dict[str, Any] | None = None,
-                 actions_digests: Sequence[str] | None = None) -> dict[str, Path]:
+                 actions_digests: Sequence[str] | None = None, latency_steps: Sequence[int] | None = None,
+                 latency: dict[str, Any] | None = None) -> dict[str, Path]:
     """Write trials.json, summary.json, report.md and the plots into ``out_dir``; returns their paths.
     ``provenance`` (``provenance.provenance_record``) goes into summary.json and report.md, ``actions_digests``
-    (one per result) into trials.json."""
+    (one per result) into trials.json; ``latency_steps`` and ``latency`` as the module says."""
     results = _check_results(results)
+    groups = by_latency(results, latency_steps)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"trials": out_dir / "trials.json", "summary": out_dir / "summary.json", "markdown": out_dir / "report.md"}
-    _write_json(paths["trials"], trial_rows(results, actions_digests))
-    payload: dict[str, Any] = {"summary": summary(results), "task_success": task_success(results)}
-    if is_benchmark(results):
-        scores = scores_with_intervals(results)
-        payload["simplerenv_or"] = _jsonable_scores(scores)
+    _write_json(paths["trials"], trial_rows(results, actions_digests, latency_steps))
+    if len(groups) == 1:
+        payload = _results_payload(results)
+    else:
+        payload = {"by_latency": {str(d): _results_payload(rs) for d, rs in groups.items()}}
+    if latency:
+        payload["latency"] = {**latency, "success_by_latency": success_by_latency(results, latency_steps)}
     if provenance:
         payload["provenance"] = provenance
     _write_json(paths["summary"], payload)
-    paths["markdown"].write_text(markdown_report(results, title, model_name, provenance))
-    if plots:
+    paths["markdown"].write_text(markdown_report(results, title, model_name, provenance, latency_steps, latency))
+    if plots and len(groups) > 1:
+        paths["success_by_latency"] = plot_success_by_latency(success_by_latency(results, latency_steps),
+                                                              out_dir / "success_by_latency.png")
+    elif plots:
         paths["success_by_task"] = plot_task_rates(results, out_dir / "success_by_task.png")
         if is_benchmark(results):
-            for metric, path in plot_benchmark(scores, out_dir).items():
+            for metric, path in plot_benchmark(payload["simplerenv_or"], out_dir).items():
                 paths[f"{metric}_by_setting"] = path
+    return paths
+
+
+def comparison_table(groups: Sequence[dict[str, Any]]) -> str:
+    """`compare.comparison_groups` as Markdown: both success rates with their Wilson intervals, the paired
+    difference a - b with its bootstrap interval, the discordant pairs and McNemar's exact p-value."""
+    delays = len({g["latency_steps"] for g in groups}) > 1
+    rows = [([str(g["latency_steps"])] if delays else []) + [
+        g["setting"], str(g["trials"]), f"{_pct(100 * g['a_success'])} {_interval(g['a_ci95'], 100)}",
+        f"{_pct(100 * g['b_success'])} {_interval(g['b_ci95'], 100)}", f"{100 * g['difference']:+.1f}",
+        _interval(g["ci95"], 100), f"{g['a_only']} / {g['b_only']}", f"{g['mcnemar_p']:.3g}"] for g in groups]
+    header = (["delay (steps)"] if delays else []) + [
+        "setting", "trials", "a success % [95% Wilson]", "b success % [95% Wilson]", "a - b (points)",
+        "a - b 95% (paired bootstrap)", "a only / b only", "McNemar p (exact)"]
+    return _table(header, rows)
+
+
+def comparison_markdown(groups: Sequence[dict[str, Any]], names: Sequence[str],
+                        provenances: Sequence[dict[str, Any]]) -> str:
+    """The report of two policies evaluated on the same trials: the comparison table, then each one's provenance."""
+    parts = [f"# {names[0]} (a) against {names[1]} (b)", "",
+             f"a: `{names[0]}`, b: `{names[1]}`, each evaluated on the same trials with the same seed, settings, "
+             "disturbances and draws; each one's own report is in a/ and b/.", "", "## Paired comparison", "",
+             comparison_table(groups), "",
+             "A row pairs every trial with itself under the other policy. The difference of success rates a - b has "
+             f"the 95% percentile interval of {BOOTSTRAP_DRAWS} paired bootstrap draws over those trials (seed 0); "
+             "McNemar's exact test takes the discordant pairs (one policy succeeds, the other fails) as Binomial(n, "
+             "1/2) under equal success, two-sided. \"all\" pools every setting of a delay."]
+    for side, name, record in zip("ab", names, provenances):
+        parts += provenance_section(record, heading=f"Provenance of {side} ({name})")
+    return "\n".join(parts) + "\n"
+
+
+def write_comparison(groups: Sequence[dict[str, Any]], out_dir: str | Path, names: Sequence[str],
+                     provenances: Sequence[dict[str, Any]]) -> dict[str, Path]:
+    """summary.json (``comparison``: both names and the groups; ``a``, ``b``: each one's name and provenance) and
+    report.md in ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"summary": out_dir / "summary.json", "markdown": out_dir / "report.md"}
+    payload = {"comparison": {"a": names[0], "b": names[1], "groups": list(groups)},
+               **{side: {"name": name, "provenance": record} for side, name, record in zip("ab", names, provenances)}}
+    _write_json(paths["summary"], payload)
+    paths["markdown"].write_text(comparison_markdown(groups, names, provenances))
     return paths
 
 

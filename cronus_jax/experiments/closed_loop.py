@@ -556,10 +556,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log(f"{stage} stopped at step {trained_steps(out / stage)} (time limit); run the same command again")
                 return 0
         elif stage == "evaluate":
-            for name in POLICIES:
+            ready = [name for name in POLICIES if trained_steps(out / name) >= args.post_train_steps]
+            for name in ready:  # a policy trained in full, so that one can be evaluated before the other is trained
                 evaluate_policy(name, args)
-            for step in snapshot_steps(args):
-                evaluate_policy("multi_frame", args, step, "clean")
+            if "multi_frame" in ready:
+                for step in snapshot_steps(args):
+                    evaluate_policy("multi_frame", args, step, "clean")
+            if len(ready) < len(POLICIES):
+                log(f"evaluate: only {', '.join(ready) or 'none'} trained so far; run the same command again")
+                return 0
             log(f"open-loop errors: {open_loop_errors(args)}")
         else:
             log(f"report: {write_summary(args)}")
