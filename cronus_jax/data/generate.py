@@ -1,12 +1,16 @@
-"""Write scripted-expert demonstrations of a simulator suite as an RLDS dataset.
+"""Write scripted-expert demonstrations of a simulator suite as an RLDS dataset, or as a LeRobot dataset.
 
     python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/
     python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/ --trials demonstration --diverse
+    python -m cronus_jax.data.generate --suite widowx_bridge --episodes 100 --out data/ --format lerobot
 
 write `data/sim_widowx_bridge/1.0.0/` (the second from layouts apart from the evaluation trials, in varied
 demonstrator styles) in the bridge_dataset layout (google_* suites: fractal layout, libero_*
 suites: LIBERO layout), with `dataset_statistics.json`, ready for
 `train.py --config.data.source=rlds --config.data.dir=data --config.data.datasets=sim_widowx_bridge:1.0`.
+The third writes the LeRobot dataset `data/sim_widowx_bridge/` (codebase v3.0, H.264 video; `--lerobot-version
+v2.1`, `--video-codec av1`) of the same layout (cronus_jax/data/lerobot_writer.py), ready for
+`train.py --config.data.source=lerobot --config.data.dir=data/sim_widowx_bridge`.
 
 The episodes come from `cronus_jax.sim.rollout.expert_episodes(suite, episodes, seed, image_size)`, which yields
 canonical episode dicts (cronus_jax.data.writer): {"images": {camera: (T, H, W, 3) uint8}, "state": (T, P),
@@ -25,6 +29,9 @@ from typing import Callable, Iterator
 
 ROLLOUT_MODULE = "cronus_jax.sim.rollout"
 TRIAL_SETS = ("evaluation", "demonstration")  # cronus_jax.sim.rollout.TRIAL_SETS, without importing MuJoCo
+FORMATS = ("rlds", "lerobot")
+LEROBOT_VERSIONS = ("v3.0", "v2.1")  # cronus_jax.data.lerobot_writer.VERSIONS
+VIDEO_CODECS = ("h264", "av1")  # cronus_jax.data.lerobot_writer.CODECS
 
 
 class SimulatorUnavailable(RuntimeError):
@@ -61,10 +68,12 @@ def layout_cameras(episodes: Iterator[dict], primary: str, cameras: tuple[str, .
 
 def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: int = 256,
              force: bool = False, tasks: tuple[str, ...] | None = None, batch_size: int = 16,
-             max_steps: int | None = None, trials: str = "evaluation", diverse: bool = False) -> dict:
+             max_steps: int | None = None, trials: str = "evaluation", diverse: bool = False,
+             data_format: str = "rlds", lerobot_version: str = "v3.0", video_codec: str = "h264") -> dict:
     """Roll out the suite's experts and write them; returns a summary (path, episodes, transitions).
     `trials` ("evaluation" or "demonstration") and `diverse` choose the layouts and the demonstrator styles
-    (``expert_episodes``); demonstration trials keep the evaluation trials out of the training data."""
+    (``expert_episodes``); demonstration trials keep the evaluation trials out of the training data. `data_format`
+    "lerobot" writes a LeRobot dataset (`lerobot_version`, `video_codec`) instead of RLDS."""
     from cronus_jax.data import oxe
 
     layout = oxe.layout_for_suite(suite)  # checks the suite before anything is imported or simulated
@@ -74,11 +83,18 @@ def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: 
         raise ValueError(f"--image-size={image_size} must be >= 1.")
     if trials not in TRIAL_SETS:
         raise ValueError(f"--trials={trials!r}; expected one of {', '.join(TRIAL_SETS)}.")
-    rollouts = expert_episodes_function(suite)
-    from cronus_jax.data import rlds, writer  # TensorFlow, only once there is something to write
-
+    for flag, value, choices in (("format", data_format, FORMATS), ("video-codec", video_codec, VIDEO_CODECS),
+                                 ("lerobot-version", lerobot_version, LEROBOT_VERSIONS)):
+        if value not in choices:
+            raise ValueError(f"--{flag}={value!r}; expected one of {', '.join(choices)}.")
     name = oxe.generated_dataset_name(suite)
-    writer.check_output_free(out, layout, name, force)
+    rollouts = expert_episodes_function(suite)
+    from cronus_jax.data import lerobot_writer, rlds, writer  # TensorFlow, only once there is something to write
+
+    if data_format == "lerobot":
+        lerobot_writer.check_output_free(out, name, force)
+    else:
+        writer.check_output_free(out, layout, name, force)
     spec = writer.layout(layout)
     options = {"tasks": tuple(tasks)} if tasks else {}
     if max_steps:
@@ -89,10 +105,14 @@ def generate(suite: str, episodes: int, out: str, *, seed: int = 0, image_size: 
         options["diverse"] = True
     stream = layout_cameras(rollouts(suite, episodes, seed, image_size, batch_size=batch_size, **options),
                             spec.required_cameras[0], spec.cameras)
-    path = writer.write_dataset(stream, layout, out, name=name, force=force)
+    if data_format == "lerobot":
+        path = lerobot_writer.write_layout(stream, layout, out, name=name, version=lerobot_version,
+                                           codec=video_codec, force=force)
+    else:
+        path = writer.write_dataset(stream, layout, out, name=name, force=force)
     statistics = json.loads((path / rlds.STATISTICS_FILE).read_text())
-    return {"dataset": str(path), "name": name, "layout": layout, "episodes": statistics["num_trajectories"],
-            "transitions": statistics["num_transitions"]}
+    return {"dataset": str(path), "name": name, "layout": layout, "format": data_format,
+            "episodes": statistics["num_trajectories"], "transitions": statistics["num_transitions"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--diverse", action="store_true",
                         help="vary the expert's speed, hover height and hand noise, and push it off course in some "
                              "episodes (it records its clean commands)")
+    parser.add_argument("--format", default="rlds", choices=FORMATS,
+                        help="rlds: OUT/sim_<suite>/<version>/ (TFDS); lerobot: OUT/sim_<suite>/ (LeRobot dataset)")
+    parser.add_argument("--lerobot-version", default="v3.0", choices=LEROBOT_VERSIONS,
+                        help="--format lerobot: the codebase version (v3.0 aggregates episodes per file)")
+    parser.add_argument("--video-codec", default="h264", choices=VIDEO_CODECS,
+                        help="--format lerobot: the cameras' codec")
     args = parser.parse_args(argv)
     from cronus_jax.data import DatasetError
 
@@ -119,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = generate(args.suite, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
                            force=args.force, tasks=tuple(t for t in args.tasks.split(",") if t),
                            batch_size=args.batch_size, max_steps=args.max_steps or None, trials=args.trials,
-                           diverse=args.diverse)
+                           diverse=args.diverse, data_format=args.format, lerobot_version=args.lerobot_version,
+                           video_codec=args.video_codec)
     except (SimulatorUnavailable, DatasetError, FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

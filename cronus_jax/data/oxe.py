@@ -14,12 +14,15 @@ drops the last one); images and instructions are cut to the same T'.
 Generated datasets (`python -m cronus_jax.data.generate`) are named `sim_<suite>` and use the layout and the
 standardisation of the real robot their suite mirrors: `sim_widowx_bridge` is bridge, `sim_google_*` is
 fractal, `sim_libero_*` is LIBERO.
+
+A dataset outside the registry is declared in a file instead (cronus_jax/data/declared.py): its entry has the
+layout `declared`, the field widths the declaration needs, and the declaration itself in its statistics' key.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -30,6 +33,7 @@ Transform = Callable[[Fields], tuple[np.ndarray, np.ndarray]]
 
 # The six motion dims are deltas, the gripper is an absolute command (this also decides padding past the end).
 ABSOLUTE_GRIPPER_ONLY = (False,) * 6 + (True,)
+DECLARED_LAYOUT = "declared"  # the layout of an entry made from a declaration file, not from this registry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +46,10 @@ class Standardization:
     transform: Transform  # fields -> (action (T', 7), proprio (T', P)); the first T' steps are kept
     revision: int = 1  # bump when `transform` changes, so cached statistics are recomputed
     absolute_action_mask: tuple[bool, ...] = ABSOLUTE_GRIPPER_ONLY
+    # Declared entries only: the least number of entries each 1-D field of `fields` must have (the registry's
+    # layouts fix their shapes in rlds.REQUIRED), and the canonical declaration, which the statistics depend on.
+    widths: Mapping[str, int] = dataclasses.field(default_factory=dict)
+    declaration: Mapping[str, Any] | None = None
 
     @property
     def normalization_mask(self) -> tuple[bool, ...]:
@@ -50,8 +58,11 @@ class Standardization:
 
     def fingerprint(self) -> dict:
         """What the statistics depend on, for their cache key."""
-        return {"standardization": self.name, "revision": self.revision, "fields": list(self.fields),
-                "mask": list(self.normalization_mask)}
+        key = {"standardization": self.name, "revision": self.revision, "fields": list(self.fields),
+               "mask": list(self.normalization_mask)}
+        if self.declaration is not None:  # the registry's keys stay as they were, so their caches stay valid
+            key["declaration"] = dict(self.declaration)
+        return key
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -175,8 +186,11 @@ def generated_dataset_name(suite: str) -> str:
     return GENERATED_PREFIX + suite
 
 
-def standardization(name: str) -> Standardization:
-    """The registry entry of a dataset name (a real OXE/LIBERO name, or `sim_<suite>` for generated data)."""
+def standardization(name: str, declared: Mapping[str, Standardization] | None = None) -> Standardization:
+    """The entry of a dataset name: a declared one (cronus_jax/data/declared.py) of that name, else the registry's
+    (a real OXE/LIBERO name, or `sim_<suite>` for generated data)."""
+    if declared and name in declared:
+        return declared[name]
     if name in DATASETS:
         return DATASETS[name]
     if name.startswith(GENERATED_PREFIX):
@@ -185,5 +199,6 @@ def standardization(name: str) -> Standardization:
         except DatasetError:
             pass
     raise DatasetError(f"no standardisation is registered for dataset {name!r}; expected one of "
-                       f"{sorted(DATASETS)} or a generated 'sim_<suite>' name (sim_widowx_bridge, sim_google_*, "
-                       "sim_libero_*).")
+                       f"{sorted(DATASETS)}, a generated 'sim_<suite>' name (sim_widowx_bridge, sim_google_*, "
+                       "sim_libero_*), or a declaration of that name in a file given by data.declarations "
+                       "(docs/data.md).")

@@ -25,6 +25,12 @@ the data per epoch already trained; the batches are exactly the uninterrupted ru
 
 Threads and memory: tf.data runs in a private thread pool of `threads` threads, with autotuning capped at that
 many cores and `ram_budget_gb` of buffers; the shuffle buffer holds encoded frames (M per camera per element).
+
+LeRobot datasets (mixture entries `lerobot:<dir>`, cronus_jax/data/lerobot.py) enter at the trajectory stage: their
+episodes, in a seeded order reshuffled every epoch, are read `threads` at a time into trajectories of the RLDS
+reader's form (frames decoded from the video and kept as JPEG), and from there on everything above is shared.
+Datasets outside the registry take their standardisation from declaration files (`declarations`,
+cronus_jax/data/declared.py).
 """
 
 from __future__ import annotations
@@ -32,13 +38,14 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from cronus_jax.data import DatasetError, oxe, rlds
-from cronus_jax.data.tf_runtime import tf
+from cronus_jax.data import DatasetError, declared, lerobot, oxe, rlds
+from cronus_jax.data.tf_runtime import tf, tfds
 from cronus_jax.model.config import NON_NEGATIVE_INT, POSITIVE, POSITIVE_INT, check_fields
 # The TF-free half of the contract lives in windowing.py (shared with the resident source); these names stay
 # importable from here.
@@ -70,6 +77,7 @@ class PipelineSpec:
     statistics_dir: str = ""  # cache of computed statistics; "" = ~/.cache/cronus_jax/statistics
     process_index: int = 0
     process_count: int = 1
+    declarations: tuple[str, ...] = ()  # declaration files (YAML or JSON) of datasets outside the registry
 
     def validate(self) -> None:
         if not self.mixture:
@@ -88,16 +96,19 @@ class PipelineSpec:
 
 
 def parse_mixture(text: str | Mapping[str, float] | Sequence[tuple[str, float]]) -> tuple[tuple[str, float], ...]:
-    """'bridge_dataset:1.0,fractal20220817_data:0.5' (a missing weight is 1.0) -> ((name, weight), ...)."""
+    """'bridge_dataset:1.0,fractal20220817_data:0.5,lerobot:my_robot:2' (a missing weight is 1.0) ->
+    ((name, weight), ...); a LeRobot entry keeps its prefix in its name ('lerobot:my_robot')."""
     if isinstance(text, Mapping):
         return tuple((str(k), float(v)) for k, v in text.items())
     if not isinstance(text, str):
         return tuple((str(k), float(v)) for k, v in text)
     out = []
     for entry in filter(None, (e.strip() for e in text.split(","))):
-        name, _, weight = entry.partition(":")
+        prefix = lerobot.PREFIX if lerobot.is_entry(entry) else ""
+        name, _, weight = entry[len(prefix):].partition(":")
+        name = prefix + name.strip()
         try:
-            out.append((name.strip(), float(weight) if weight else 1.0))
+            out.append((name, float(weight) if weight else 1.0))
         except ValueError:
             raise DatasetError(f"data.datasets entry {entry!r} has a weight that is not a number; expected "
                                "'name:weight', e.g. 'bridge_dataset:1.0'.") from None
@@ -193,33 +204,100 @@ def frame_transform(index: Any, element: dict, *, size: int, train: bool, seed: 
 class Member:
     """One dataset of the mixture, opened and checked, with its statistics."""
 
-    name: str
+    name: str  # the dataset's name: its statistics' key in checkpoints (a LeRobot entry's directory name)
     path: Path
     standardization: oxe.Standardization
-    builder: Any
+    dataset: Any  # RLDS: the tfds builder; LeRobot: the opened lerobot.Dataset
     statistics: dict
     weight: float  # as given
+    format: str = "rlds"  # "rlds" or "lerobot"
+    episodes: tuple = ()  # LeRobot: this process's episodes of the split
 
     @property
     def normalizer(self) -> Normalizer:
         return Normalizer.from_statistics(self.statistics)
 
 
+def open_declared_rlds(path: str | Path, standardization: oxe.Standardization, cameras: Sequence[str]) -> Any:
+    """rlds.open_dataset for a declared standardisation: the tfds builder at `path`, its `steps` checked for the
+    fields, cameras and instruction the declaration names (rlds.REQUIRED holds the registry's layouts only)."""
+    path = Path(path)
+    if not (path / "dataset_info.json").is_file() or not (path / "features.json").is_file():
+        raise DatasetError(f"{path} is not a prepared TFDS dataset directory; expected dataset_info.json and "
+                           "features.json there (the <name>/<version>/ directory tfds writes).")
+    try:
+        builder = tfds.builder_from_directory(str(path))
+    except Exception as e:  # as rlds.open_dataset: tfds raises many types for unreadable metadata
+        raise DatasetError(f"{path} could not be opened as a TFDS dataset ({type(e).__name__}); expected the "
+                           "directory tfds writes.") from e
+    features = builder.info.features
+    if "steps" not in features or not isinstance(features["steps"], tfds.features.Dataset):
+        raise DatasetError(f"dataset {path} has no 'steps' sequence; expected an RLDS dataset (episodes with a "
+                           "'steps' Dataset feature).")
+    steps, declaration = features["steps"].feature, f"the declaration of {standardization.name}"
+    wanted = {p: f"a float32 vector of at least {standardization.widths.get(p, 1)} values"
+              for p in standardization.fields}
+    wanted[standardization.instruction] = rlds.TEXT.describe()
+    for camera in cameras:
+        key = standardization.cameras.get(camera)
+        if key is None:
+            raise DatasetError(f"camera {camera!r} is not part of {declaration}; expected one of "
+                               f"{[c for c, k in standardization.cameras.items() if k]}.")
+        wanted[f"observation/{key}"] = rlds.IMAGE.describe()
+    for field, want in wanted.items():
+        feature = rlds._lookup(steps, field)
+        if feature is None:
+            raise DatasetError(f"dataset {path} has no steps/{field}; expected {want} ({declaration}).")
+        got = rlds._form(feature)
+        if field in standardization.fields:
+            ok = got.kind == "tensor" and got.dtype == "float32" and len(got.shape) == 1 and \
+                got.shape[0] is not None and got.shape[0] >= standardization.widths.get(field, 1)
+        else:
+            ok = rlds._matches(got, rlds.TEXT if field == standardization.instruction else rlds.IMAGE)
+        if not ok:
+            raise DatasetError(f"dataset {path}: steps/{field} is {got.describe()}; expected {want} ({declaration}).")
+    return builder
+
+
+def open_member(name: str, weight: float, spec: PipelineSpec, cache: Path,
+                declarations: Mapping[str, oxe.Standardization]) -> Member:
+    """One mixture entry: an RLDS dataset under data_dir, or a LeRobot dataset (`lerobot:<dir>`)."""
+    if lerobot.is_entry(name):
+        path = lerobot.entry_path(name, spec.data_dir).absolute()
+        std = oxe.standardization(path.name, declarations)
+        dataset = lerobot.open_dataset(path, std, spec.cameras)
+        statistics = lerobot.load_statistics(dataset, cache, spec.split, spec.skip_unlabeled)
+        episodes = lerobot.process_episodes(lerobot.split_episodes(dataset, spec.split), spec.process_index,
+                                            spec.process_count)
+        if not episodes:
+            raise DatasetError(f"{path}: process {spec.process_index} of {spec.process_count} gets no episodes of "
+                               f"split {spec.split!r}; expected at least one episode per process.")
+        return Member(path.name, path, std, dataset, statistics, float(weight), "lerobot", episodes)
+    std = oxe.standardization(name, declarations)
+    path = rlds.resolve_dataset_dir(spec.data_dir, name)
+    if std.layout == oxe.DECLARED_LAYOUT:
+        builder = open_declared_rlds(path, std, spec.cameras)
+    else:
+        builder = rlds.open_dataset(path, std, spec.cameras)
+    statistics = rlds.load_statistics(builder, path, std, cache, spec.split, spec.skip_unlabeled)
+    part = rlds.process_split(spec.split, spec.process_index, spec.process_count)
+    if builder.info.splits[part].num_examples == 0:
+        raise DatasetError(f"{path}: process {spec.process_index} of {spec.process_count} gets no episodes of "
+                           f"split {spec.split!r}; expected at least one episode per process.")
+    return Member(name, path, std, builder, statistics, float(weight))
+
+
 def open_members(spec: PipelineSpec) -> list[Member]:
     """Resolve, open and schema-check every dataset, and load (or compute once) its statistics."""
     spec.validate()
     cache = Path(os.path.expanduser(spec.statistics_dir or DEFAULT_STATISTICS_DIR))
-    members = []
-    for name, weight in spec.mixture:
-        std = oxe.standardization(name)
-        path = rlds.resolve_dataset_dir(spec.data_dir, name)
-        builder = rlds.open_dataset(path, std, spec.cameras)
-        statistics = rlds.load_statistics(builder, path, std, cache, spec.split, spec.skip_unlabeled)
-        part = rlds.process_split(spec.split, spec.process_index, spec.process_count)
-        if builder.info.splits[part].num_examples == 0:
-            raise DatasetError(f"{path}: process {spec.process_index} of {spec.process_count} gets no episodes of "
-                               f"split {spec.split!r}; expected at least one episode per process.")
-        members.append(Member(name, path, std, builder, statistics, float(weight)))
+    declarations = declared.load(spec.declarations)
+    members = [open_member(name, weight, spec, cache, declarations) for name, weight in spec.mixture]
+    names = [m.name for m in members]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise DatasetError(f"data.datasets names {repeated[0]!r} twice; expected each dataset once (their "
+                           "statistics are stored by name).")
     return members
 
 
@@ -255,12 +333,47 @@ def _window_trajectory(traj: dict, *, member: Member, index: int, spec: Pipeline
             "dataset_index": tf.fill([length], tf.constant(index, tf.int32))}
 
 
+def lerobot_trajectories(dataset: lerobot.Dataset, episodes: Sequence[lerobot.Episode], *, shuffle: bool = False,
+                         seed: int = 0, parallel: int | None = None) -> Any:
+    """tf.data of LeRobot episodes as rlds.read_trajectories' trajectories; the episode order is reshuffled with
+    `seed` every epoch when asked (deterministic), and `parallel` episodes are read at once."""
+    std = dataset.standardization
+    cameras, fields = dataset.cameras, std.fields
+    widths = {path: (stop if stop is not None else dataset.features[column]["shape"][0]) - (start or 0)
+              for path, (column, start, stop) in lerobot.column_map(std).items()}
+    episodes = tuple(episodes)
+
+    def read(position):
+        traj = lerobot.read_trajectory(dataset, episodes[int(position)])
+        return ([traj["fields"][p] for p in fields] + [np.asarray(traj["images"][c], object) for c in cameras]
+                + [traj["instruction"]])
+
+    def tensors(position):
+        out = tf.numpy_function(read, [position], [tf.float32] * len(fields) + [tf.string] * (len(cameras) + 1),
+                                stateful=False)
+        for value, path in zip(out, fields):
+            value.set_shape([None, widths[path]])
+        for value in out[len(fields):]:
+            value.set_shape([None])
+        return {"fields": dict(zip(fields, out[:len(fields)])),
+                "images": dict(zip(cameras, out[len(fields):-1])), "instruction": out[-1]}
+
+    positions = tf.data.Dataset.range(len(episodes))
+    if shuffle and len(episodes) > 1:
+        positions = positions.shuffle(len(episodes), seed=seed, reshuffle_each_iteration=True)
+    return positions.map(tensors, num_parallel_calls=parallel or 1, deterministic=True)
+
+
 def member_frames(member: Member, index: int, spec: PipelineSpec) -> Any:
     """This process's part of one dataset as an endless stream of windowed steps (images still encoded)."""
-    trajectories = rlds.read_trajectories(
-        member.builder, member.standardization, cameras=spec.cameras, shuffle_files=True,
-        split=rlds.process_split(spec.split, spec.process_index, spec.process_count),
-        seed=_process_seed(spec, 100 + index), parallel_reads=spec.threads)
+    if member.format == "lerobot":
+        trajectories = lerobot_trajectories(member.dataset, member.episodes, shuffle=True,
+                                            seed=_process_seed(spec, 100 + index), parallel=spec.threads)
+    else:
+        trajectories = rlds.read_trajectories(
+            member.dataset, member.standardization, cameras=spec.cameras, shuffle_files=True,
+            split=rlds.process_split(spec.split, spec.process_index, spec.process_count),
+            seed=_process_seed(spec, 100 + index), parallel_reads=spec.threads)
     if spec.skip_unlabeled:
         trajectories = trajectories.filter(lambda t: rlds.is_labelled(t["instruction"]))
     windowed = trajectories.repeat().map(
@@ -315,7 +428,26 @@ class Pipeline:
         return stream.batch(batch_size, drop_remainder=True).prefetch(self.spec.prefetch)
 
     def batches(self, start_step: int, batch_size: int) -> Iterator[dict]:
-        return self.dataset(start_step, batch_size).as_numpy_iterator()
+        return reported(self.dataset(start_step, batch_size).as_numpy_iterator())
+
+
+_DATASET_ERROR = re.compile(r"DatasetError: (.+?)(?:\n|$)")
+
+
+def reported(iterator: Iterator[dict]) -> Iterator[dict]:
+    """`iterator`, with a DatasetError raised while tf.data read a file (bad data found only when an episode is
+    read, such as a timestamp outside its video) raised again as itself: one sentence, not TF's error chain."""
+    while True:
+        try:
+            item = next(iterator)
+        except StopIteration:
+            return
+        except tf.errors.OpError as e:
+            found = _DATASET_ERROR.search(str(e.message))
+            if found is None:
+                raise
+            raise DatasetError(found.group(1)) from None
+        yield item
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -357,22 +489,37 @@ class RLDSSource:
                 "tokenizer": self._tokenizer_spec, "prompt_format": self._prompt_format}
 
 
+def config_mixture(data: Any) -> tuple[str, tuple[tuple[str, float], ...]]:
+    """(data_dir, mixture) of the config's `data` block: data.source='lerobot' with no data.datasets is the one
+    LeRobot dataset in data.dir; otherwise data.datasets' entries, RLDS or `lerobot:`, under data.dir."""
+    source = str(data.get("source", "rlds"))
+    if not data.dir:
+        if source == "lerobot":
+            raise DatasetError("data.source='lerobot' needs data.dir, the LeRobot dataset's directory (meta/info.json, "
+                               "data/, videos/).")
+        raise DatasetError(f"data.source={source!r} needs data.dir, the directory that holds <name>/<version>/ of "
+                           "every dataset in data.datasets.")
+    if source == "lerobot" and not str(data.datasets).strip():
+        path = Path(str(data.dir)).expanduser().absolute()
+        return str(path.parent), ((lerobot.PREFIX + str(path), 1.0),)
+    return str(data.dir), parse_mixture(data.datasets)
+
+
 def source_from_config(data: Any, stage: str, model_config: Any, process_index: int = 0, process_count: int = 1
                        ) -> RLDSSource:
     """The training config's `data` block (cronus_jax/train/config.py) -> an RLDSSource for this process."""
-    if not data.dir:
-        raise DatasetError("data.source='rlds' needs data.dir, the directory that holds <name>/<version>/ of "
-                           "every dataset in data.datasets.")
+    data_dir, mixture = config_mixture(data)
     single_frame = stage == "pretrain"
     spec = PipelineSpec(
-        data_dir=str(data.dir), mixture=parse_mixture(data.datasets),
+        data_dir=data_dir, mixture=mixture,
         num_frames=1 if single_frame else model_config.num_frames,
         chunk_length=1 if single_frame else model_config.decoder.chunk_length,
         image_size=model_config.image_size, split=str(data.split), weighting=str(data.weighting),
         shuffle_buffer=int(data.shuffle_buffer), augment=bool(data.augment), seed=int(data.seed),
         threads=int(data.threads), ram_budget_gb=float(data.ram_budget_gb), prefetch=int(data.prefetch),
         skip_unlabeled=bool(data.skip_unlabeled),
-        statistics_dir=str(data.statistics_dir), process_index=process_index, process_count=process_count)
+        statistics_dir=str(data.statistics_dir), process_index=process_index, process_count=process_count,
+        declarations=tuple(p.strip() for p in str(data.get("declarations", "")).split(",") if p.strip()))
     prompts, tok_spec, fmt = prompt_encoder(str(data.tokenizer), str(data.prompt_format), model_config,
                                             int(data.prompt_length))
     action_tokenizer = None

@@ -48,7 +48,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
 
     c.data = ml_collections.ConfigDict()
     # "sim": MJX expert demonstrations generated once and cached (the embedded default of `tiny`);
-    # "synthetic": procedural arrays, no simulator; "rlds": datasets on local disk
+    # "synthetic": procedural arrays, no simulator; "rlds": datasets on local disk; "lerobot": the LeRobot dataset
+    # in data.dir (or data.datasets' entries, as for rlds)
     c.data.source = "sim" if variant in TRAINED_FROM_SCRATCH else "synthetic"
     c.data.batch_size = batch
     c.data.episodes = 12 if variant == "tiny" else 32  # synthetic and sim: how many episodes
@@ -68,6 +69,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     # data.source="rlds": a mixture of RLDS datasets on local disk (cronus_jax/data/pipeline.py)
     c.data.dir = ""  # holds <name>/<version>/ for every dataset of the mixture (sim: the cache, "" = default)
     c.data.datasets = ""  # the mixture, "name:weight,...", e.g. "bridge_dataset:1.0,fractal20220817_data:1.0"
+    # (a LeRobot dataset is "lerobot:<dir>:weight", <dir> absolute or under data.dir)
+    c.data.declarations = ""  # YAML/JSON files declaring datasets outside the registry, comma-separated (docs/data.md)
     c.data.weighting = "transitions"  # weight x each dataset's transitions (the release), or "explicit"
     c.data.split = "train"
     c.data.shuffle_buffer = 250_000  # elements (windowed steps), the release's

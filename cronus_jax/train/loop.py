@@ -81,7 +81,7 @@ def plan(config: Any, devices=None) -> Plan:
                                   model_config.backbone_head_dims))
 
 
-DATA_SOURCES = ("sim", "synthetic", "rlds")
+DATA_SOURCES = ("sim", "synthetic", "rlds", "lerobot")
 
 
 def make_source(config: Any, p: Plan) -> BatchSource:
@@ -94,7 +94,7 @@ def make_source(config: Any, p: Plan) -> BatchSource:
     if config.data.source == "sim" and resident.resolve_sim_reader(reader) == "arrays":
         return resident.source_from_config(config.data, p.stage, p.model_config, jax.process_index(),
                                            jax.process_count())
-    if config.data.source in ("rlds", "sim"):
+    if config.data.source in ("rlds", "lerobot", "sim"):  # a LeRobot dataset goes through the RLDS pipeline
         from cronus_jax.data.pipeline import source_from_config  # imports TensorFlow, so only when asked for
 
         data = config.data
