@@ -817,3 +817,11 @@ def test_decoder_fit_errors_score_motion_and_the_grippers_open_state():
     assert errors["first_action_mae"] == pytest.approx(0.1, abs=1e-6)  # 0.6 over 6 motion dims
     assert errors["motion_mae"] == pytest.approx(0.6 / 30, abs=1e-6)  # over 5 actions x 6 dims
     assert errors["gripper_wrong"] == 1.0
+
+
+def test_data_memory_bench_streams_a_written_lerobot_dataset_for_one_epoch(tmp_path):
+    written = run_bench("data_memory.py", "write", "--out", str(tmp_path), "--episodes", "4")
+    assert written["frames"] == 200 and written["disk_mb"] > 0
+    streamed = run_bench("data_memory.py", "stream", "--dataset", written["dataset"])
+    assert streamed["entry"] == "lerobot:sim_widowx_bridge" and streamed["elements"] == 192  # 200 // 64 batches
+    assert streamed["peak_rss_mb"] >= max(streamed["rss_mb_during"]) >= streamed["rss_mb_opened"] > 0
