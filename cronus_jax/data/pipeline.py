@@ -221,15 +221,7 @@ class Member:
 def open_declared_rlds(path: str | Path, standardization: oxe.Standardization, cameras: Sequence[str]) -> Any:
     """rlds.open_dataset for a declared standardisation: the tfds builder at `path`, its `steps` checked for the
     fields, cameras and instruction the declaration names (rlds.REQUIRED holds the registry's layouts only)."""
-    path = Path(path)
-    if not (path / "dataset_info.json").is_file() or not (path / "features.json").is_file():
-        raise DatasetError(f"{path} is not a prepared TFDS dataset directory; expected dataset_info.json and "
-                           "features.json there (the <name>/<version>/ directory tfds writes).")
-    try:
-        builder = tfds.builder_from_directory(str(path))
-    except Exception as e:  # as rlds.open_dataset: tfds raises many types for unreadable metadata
-        raise DatasetError(f"{path} could not be opened as a TFDS dataset ({type(e).__name__}); expected the "
-                           "directory tfds writes.") from e
+    builder = rlds.open_builder(path)
     features = builder.info.features
     if "steps" not in features or not isinstance(features["steps"], tfds.features.Dataset):
         raise DatasetError(f"dataset {path} has no 'steps' sequence; expected an RLDS dataset (episodes with a "

@@ -92,6 +92,13 @@ def resolve_dataset_dir(root: str | Path, name: str) -> Path:
 def open_dataset(path: str | Path, standardization: oxe.Standardization,
                  cameras: Sequence[str] = ("primary",)) -> Any:
     """The tfds builder of the prepared dataset at `path`, its schema checked for `standardization`."""
+    builder = open_builder(path)
+    check_schema(builder, standardization, cameras, str(path))
+    return builder
+
+
+def open_builder(path: str | Path) -> Any:
+    """The tfds builder of the prepared dataset directory at `path`, or one DatasetError saying what is not there."""
     path = Path(path)
     if not (path / "dataset_info.json").is_file() or not (path / "features.json").is_file():
         raise DatasetError(f"{path} is not a prepared TFDS dataset directory; expected dataset_info.json and "
@@ -101,7 +108,6 @@ def open_dataset(path: str | Path, standardization: oxe.Standardization,
     except Exception as e:  # tfds raises many types for unreadable metadata; one sentence is what a user needs
         raise DatasetError(f"{path} could not be opened as a TFDS dataset ({type(e).__name__}: "
                            f"{str(e).splitlines()[0] if str(e) else ''}); expected the directory tfds writes.") from e
-    check_schema(builder, standardization, cameras, str(path))
     return builder
 
 
