@@ -31,7 +31,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from cronus_jax.data import DatasetError, lerobot, oxe
+from cronus_jax.data import DatasetError, lerobot, oxe, publish
 
 VERSIONS = ("v3.0", "v2.1")
 CODECS = {"h264": "libx264", "av1": "libsvtav1"}  # info.json's video.codec -> the PyAV encoder
@@ -376,11 +376,7 @@ def write_episodes(episodes: Iterable[Episode], out_dir: str | Path, name: str, 
         info["features"] = info_features(schema, fps, codec)
         (root / lerobot.INFO_FILE).write_text(json.dumps(info, indent=4))
         (root / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
-        if finish is not None:
-            finish(root)
-        if target.exists():  # only with force: the old one goes only once the new one is complete
-            target.rename(staging / "replaced")
-        root.rename(target)
+        publish(root, target, staging, finish)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return target

@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
-from cronus_jax.data import DatasetError, oxe, rlds
+from cronus_jax.data import DatasetError, oxe, publish, rlds
 from cronus_jax.data.tf_runtime import tfds
 
 F = tfds.features
@@ -445,12 +445,7 @@ def write_examples(examples: Iterable[tuple[str, Example]], features: Any, out_d
         builder = _EpisodeBuilder(name=name, version=version, features=features, examples=examples,
                                   data_dir=str(staging))
         builder.download_and_prepare(download_config=tfds.download.DownloadConfig())
-        written = staging / name / version
-        if finish is not None:
-            finish(written)
-        if target.exists():  # only with force: the old one goes only once the new one is complete
-            target.rename(staging / "replaced")
-        written.rename(target)
+        publish(staging / name / version, target, staging, finish)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return target
