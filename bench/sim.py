@@ -3,6 +3,7 @@ at 5 Hz), with and without rendering the 3rd-person camera, at several batch siz
 
     python bench/sim.py                                  # batches 1, 8, 32; 224x224 images
     python bench/sim.py --batches 64,256,1024 --out out.json
+    python bench/sim.py --no_render --batches 24 --batched_physics   # the CPU stall, stopped by the watchdog
 
 One jitted program per (batch, render) runs `--steps` control steps (`rollout.make_rollout`'s loop of the
 vmapped env step) under the scripted expert, so contacts and grasps happen as in a real rollout. With
@@ -75,16 +76,16 @@ def frames_kept(hlo_text: str, batch: int, image_size: int) -> bool:
 
 
 def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict | None = None,
-                 record: tuple[str, ...] = ()) -> dict:
+                 record: tuple[str, ...] = (), one_by_one: bool | None = None) -> dict:
     """First-call (compile) time and median time of `steps` control steps of `batch` trials, recording
-    `record` (see `rollout.make_rollout`)."""
+    `record`; `one_by_one` is `rollout.batched_step`'s (see `rollout.make_rollout`)."""
     from cronus_jax.sim import rollout
 
     ids = np.arange(batch) % env.num_trials
     trials = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[ids]), env.task.trials)
     trials.update(extra or {})
     start = time.perf_counter()
-    hlo, run = rollout.make_rollout(env, policy, steps, record).compile_for(trials)
+    hlo, run = rollout.make_rollout(env, policy, steps, record, one_by_one=one_by_one).compile_for(trials)
     kept = frames_kept(hlo, batch, env.image_size) if env.render_images else None
     if kept is False:
         print(f"# warning: the compiled rollout of {batch} trials holds no frame: XLA dropped the rendering, "
@@ -104,14 +105,15 @@ def time_rollout(env, policy, batch: int, steps: int, repeats: int, extra: dict 
             "physics_steps_per_s": batch * steps * env.task.robot.substeps / median}
 
 
-def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int) -> dict:
+def measure(batch: int, render_images: bool, steps: int, repeats: int, image_size: int,
+            one_by_one: bool | None = None) -> dict:
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import make_task
 
     env = ManipulationEnv(make_task("widowx_bridge"), render_images=render_images, image_size=image_size)
     policy, record = reading_expert(env) if render_images else (rollout.expert_policy(env), ())
-    row = time_rollout(env, policy, batch, steps, repeats, record=record)
+    row = time_rollout(env, policy, batch, steps, repeats, record=record, one_by_one=one_by_one)
     return {"render": render_images, "image_size": image_size if render_images else None, **row}
 
 
@@ -124,12 +126,16 @@ def main() -> None:
     p.add_argument("--no_render", action="store_true", help="state only")
     p.add_argument("--render_only", action="store_true", help="with images only")
     p.add_argument("--out", "--json", dest="out", default=None, help="also write the rows to this JSON file")
+    p.add_argument("--batched_physics", action="store_true",
+                   help="vmap the env step over the whole batch on the CPU too (reproduction: from 19 trials jaxlib's "
+                        "batched LAPACK calls can deadlock XLA's CPU pool; the rollout watchdog then stops the run)")
     a = p.parse_args()
     modes = [False] if a.no_render else [True] if a.render_only else [False, True]
     rows = []
     for render_images in modes:
         for b in (int(x) for x in a.batches.split(",")):
-            row = measure(b, render_images, a.steps, a.repeats, a.image_size)
+            row = measure(b, render_images, a.steps, a.repeats, a.image_size,
+                          one_by_one=False if a.batched_physics else None)
             rows.append(row)
             print(json.dumps(row), flush=True)
     print_table(rows, TABLE)

@@ -114,7 +114,19 @@ def _filter_native_stderr() -> None:
         os.dup2(original, 2)  # closes this process's write end of the pipe, so the thread reads to the end
         thread.join(timeout=2.0)
 
-    atexit.register(restore)
+    _stderr_restores.append(restore)
+    atexit.register(release_stderr)
+
+
+_stderr_restores: list[Callable[[], None]] = []  # one per `_filter_native_stderr` still holding file descriptor 2
+
+
+def release_stderr() -> None:
+    """Give file descriptor 2 back from `quiet_startup`'s filters (the latest first), each once its thread has passed
+    on everything written so far; nothing to do without one. At exit, and before `os._exit`, which runs no atexit
+    hook."""
+    while _stderr_restores:
+        _stderr_restores.pop()()
 
 
 def quiet_startup() -> None:
