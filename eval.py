@@ -37,7 +37,9 @@ from absl import flags
 
 from cronus_jax.cli import run
 from cronus_jax.evaluation.sweep import actions_digests, pick_video_runs, plan_runs, trial_records, write_videos
-from cronus_jax.model.config import DIT_KERNELS, ConfigError
+from cronus_jax.inference.settings import define_flags as define_inference_flags
+from cronus_jax.inference.settings import from_flags as inference_options
+from cronus_jax.model.config import ConfigError
 
 POLICIES = ("expert", "random")
 BENCHMARKS = ("simplerenv_or",)
@@ -56,26 +58,8 @@ flags.DEFINE_integer("seed", 0, "seed of every random draw (per trial: folded wi
 flags.DEFINE_string("out", None, "directory for trials.json, summary.json, report.md, plots and videos")
 flags.DEFINE_bool("progress", True, "show a progress bar")
 flags.DEFINE_string("camera", None, "camera the policy sees (default: the suite's first)")
-flags.DEFINE_integer("sample_steps", 10, "DDIM steps")
-flags.DEFINE_float("guidance_scale", 1.5, "classifier-free guidance scale")
-flags.DEFINE_bool("release_guidance", False, "guide only the first action_dim chunk steps, as the official release")
-flags.DEFINE_enum("execution", "ensemble", ["ensemble", "chunk"], "adaptive ensemble, or execute chunks (LIBERO)")
-flags.DEFINE_integer("horizon", 0, "ensemble horizon (0: 7 for WidowX, 2 for the Google robot)")
-flags.DEFINE_integer("chunk_steps", 8, "actions executed per chunk with --execution=chunk")
-flags.DEFINE_float("crop_area", 1.0, "centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
-flags.DEFINE_enum("dit_kernels", "auto", list(DIT_KERNELS),
-                  "the DiT attentions as XLA's matmuls, XLA's fused products and sums, Pallas kernels (GPU), "
-                  "auto (the Pallas kernels on a GPU; elsewhere the sums up to 8 trials a batch, the matmuls past it), "
-                  "or cuDNN's kernel (NVIDIA GPUs)")
-flags.DEFINE_enum("attention", "auto", ["auto", "xla", "cudnn"],
-                  "the backbone's attention: XLA's, cuDNN's (NVIDIA GPUs), or auto (cuDNN's on an NVIDIA GPU)")
-flags.DEFINE_enum("gemms", "cublaslt", ["xla", "cublaslt"], "the matmuls as cuBLASLt calls or XLA's Triton GEMMs (GPU)")
-flags.DEFINE_enum("graphs", "serial", ["serial", "concurrent"],
-                  "CUDA-graph kernels one after another, or ordered only by the buffers they share (GPU)")
 flags.DEFINE_integer("videos", 0, "film this many trials (one per setting for a benchmark) into --out")
 flags.DEFINE_enum("video_format", "mp4", ["mp4", "gif"], "video container")
-flags.DEFINE_string("unnorm_key", None, "the dataset whose statistics unnormalise the actions; needed where the\n"
-                    "checkpoint holds several and not exactly one of them is of the robot the suite mirrors")
 flags.DEFINE_string("rerun", None, "DIR/summary.json of an earlier --out: run that evaluation again (its flags from\n"
                     "the record) and check each trial's success and actions_digest against DIR/trials.json")
 flags.DEFINE_list("latency_steps", [], "delays in control steps (comma list): the action computed from step t's frame\n"
@@ -85,12 +69,13 @@ flags.DEFINE_list("latency_ms", [], "latencies in ms (comma list), each the dela
 flags.DEFINE_multi_string("compare", [], "two checkpoints, --compare A B: both evaluated on the same trials, the\n"
                           "paired difference of success and McNemar's exact test written to --out")
 FLAGS = flags.FLAGS
+define_inference_flags(FLAGS)  # the server's too: a served policy acts as it was evaluated
 
 # The flags that decide an evaluation's results: recorded in its provenance, and what --rerun restores.
 RESULT_FLAGS = ("policy", "checkpoint", "suite", "benchmark", "settings", "tasks", "max_steps", "trials_per_task",
                 "batch_size", "seed", "camera", "sample_steps", "guidance_scale", "release_guidance", "execution",
-                "horizon", "chunk_steps", "crop_area", "dit_kernels", "attention", "gemms", "graphs", "videos",
-                "unnorm_key", "latency_steps", "latency_ms")
+                "horizon", "chunk_steps", "crop_area", "clip_denoised", "dit_kernels", "attention", "gemms", "graphs",
+                "videos", "unnorm_key", "latency_steps", "latency_ms")
 
 
 def print_table(summary: dict) -> None:
@@ -213,17 +198,11 @@ def build_policy(env_task: Any, checkpoint: str | None) -> tuple[Any, Any, Any, 
         policy = rollout.expert_policy(env) if FLAGS.policy == "expert" else rollout.random_policy()
         return env, policy, None, None
     from cronus_jax.evaluation import policy_loop
-    from cronus_jax.policy import InferenceSettings
 
-    settings = InferenceSettings(
-        sample_steps=FLAGS.sample_steps, guidance_scale=FLAGS.guidance_scale, release_guidance=FLAGS.release_guidance,
-        execution=FLAGS.execution, horizon=FLAGS.horizon or None, chunk_steps=FLAGS.chunk_steps,
-        crop_area=FLAGS.crop_area)
+    options = inference_options(FLAGS)
     unnorm_key, chosen_by = policy_loop.choose_unnorm_key(policy_loop.stored_statistics(checkpoint),
-                                                          FLAGS.suite, FLAGS.unnorm_key)
-    loaded = policy_loop.load_policy(checkpoint, settings=settings, dit_kernels=FLAGS.dit_kernels,
-                                      attention=FLAGS.attention, gemms=FLAGS.gemms, graphs=FLAGS.graphs,
-                                      unnorm_key=unnorm_key)
+                                                          FLAGS.suite, options.unnorm_key)
+    loaded = policy_loop.load_policy(checkpoint, **dataclasses.replace(options, unnorm_key=unnorm_key).policy_kwargs())
     env = ManipulationEnv(env_task, render_images=True, image_size=loaded.config.image_size)
     return env, policy_loop.learned_policy(loaded, env, FLAGS.camera), loaded, chosen_by
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cronus_jax.data import pipeline, writer  # noqa: E402
+from cronus_jax.data import make_source, pipeline, writer  # noqa: E402
 from cronus_jax.data.synthetic import canonical_episodes  # noqa: E402
 from cronus_jax.data.tf_runtime import tf, tfds  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
@@ -47,12 +47,12 @@ def data_config(workdir: Path, threads: int, shuffle_buffer: int, batch: int, pr
     return config
 
 
-def make_source(config):
+def rlds_source(config):
     return pipeline.source_from_config(config.data, "post_train", _model(config))
 
 
 def pipeline_throughput(config, batch: int, warmup: int, windows: int, per_window: int) -> dict:
-    source = make_source(config)
+    source = rlds_source(config)
     step = 0
     for _ in range(warmup):
         source.batch(step, batch)
@@ -88,7 +88,8 @@ def training_steps(config, steps: int, rounds: int) -> dict:
     state = loop.initial_state(s, config)
     synthetic = config.copy_and_resolve_references()
     synthetic.data.source = "synthetic"
-    sources = {"rlds": loop.make_source(config, s.plan), "synthetic": loop.make_source(synthetic, s.plan)}
+    sources = {name: make_source(c.data, s.plan.stage, s.plan.model_config)
+               for name, c in (("rlds", config), ("synthetic", synthetic))}
     batch = s.plan.local_batch
     times = {name: {"wait": [], "step": []} for name in sources}
     position = {name: 0 for name in sources}

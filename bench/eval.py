@@ -26,7 +26,8 @@ from inference import random_params  # noqa: E402
 from report import print_table, write_result  # noqa: E402
 from sim import reading_expert, time_rollout  # noqa: E402
 
-from cronus_jax.model.layers import ATTENTION_CHOICES  # noqa: E402
+from cronus_jax.model.config import ATTENTION_CHOICES  # noqa: E402
+from cronus_jax.model.layers import Implementation  # noqa: E402
 
 TRIAL_STEPS = 60
 TABLE = [("policy", "policy", "8"), ("batch", "batch", "6d"), ("env steps/s", "env_steps_per_s", "12.1f"),
@@ -40,11 +41,11 @@ def learned(env, variant: str, attention: str):
     from cronus_jax.model import cronus
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.presets import model_preset
-    from cronus_jax.policy import Policy
+    from cronus_jax.inference.policy import Policy
 
     config = CronusConfig.from_dict(model_preset(variant))
     dtype = jnp.float32 if variant == "tiny" else jnp.bfloat16
-    params = random_params(cronus.CronusVLA(config, dtype), dtype)
+    params = random_params(cronus.CronusVLA(config, Implementation(dtype)), dtype)
     policy = Policy(config, params, text.ByteTokenizer(), "bytes", None, dtype=dtype, attention=attention)
     return policy_loop.learned_policy(policy, env), policy.attention
 

@@ -44,10 +44,13 @@ import jaxlib.version  # noqa: E402
 from jax.experimental import topologies  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax import policy  # noqa: E402
+from cronus_jax.inference.compile import DOTS, GEMMS, GRAPHS  # noqa: E402
+from cronus_jax.inference.settings import InferenceSettings  # noqa: E402
+from cronus_jax.inference.step import act_init  # noqa: E402
 from cronus_jax.model import cronus, dit_kernels  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
+from cronus_jax.model.config import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.layers import Implementation, REMAT_POLICIES  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 
@@ -116,12 +119,12 @@ def abstract_on(tree, device: jax.Device, dtype=None):
 
 def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll: bool = False, gemms: str = "xla",
                  graphs: str = "serial", dots: str = "separate"):
-    """`policy.act_step` (the step bench/inference.py times) compiled for `device`, with bf16 weights."""
+    """`act_step` (the step bench/inference.py times) compiled for `device`, with bf16 weights."""
     config = model.config
-    settings = policy.InferenceSettings()
+    settings = InferenceSettings()
     size = config.image_size
     args = abstract_on((cronus.abstract_params(model),), device, jnp.bfloat16) + abstract_on(
-        (jax.eval_shape(lambda: policy.act_init(batch, config, 7, settings)),
+        (jax.eval_shape(lambda: act_init(batch, config, 7, settings)),
          jax.ShapeDtypeStruct((batch, size, size, 3), jnp.float32),
          jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), jnp.int32), jax.ShapeDtypeStruct((batch, PROMPT_TOKENS), bool),
          jax.eval_shape(lambda: jax.random.key(3))), device)
@@ -131,11 +134,12 @@ def compile_step(model: cronus.CronusVLA, batch: int, device: jax.Device, unroll
 
 
 def compile_train_step(variant: str, batch: int, device: jax.Device, scan_layers: bool, stage: str = "post_train",
-                       remat_policy: str | None = None, attention: str = "xla"):
+                       remat_policy: str | None = None, attention: str = "xla", split_rows: int | None = None):
     """bench/train_step.py's training step (AdamW; each layer rematerialised keeping what `remat_policy` names, or
     no remat if None; the backbone's attention as `attention`) on one `device`, with Triton GEMMs off as the GPU
     jobs run it: without autotuning XLA finds no Triton tile for some of its matmuls."""
-    return compile_training_config(bench_config(variant, stage, batch, scan_layers, remat_policy, attention), device)
+    return compile_training_config(bench_config(variant, stage, batch, scan_layers, remat_policy, attention, split_rows),
+                                   device)
 
 
 def compile_training_config(config, device: jax.Device):
@@ -211,12 +215,12 @@ def main() -> None:
     parser.add_argument("--batches", nargs="+", type=int, default=[1])
     parser.add_argument("--dit-kernels", nargs="+", default=["xla", "reduce", "pallas"], choices=DIT_KERNELS)
     parser.add_argument("--attention", nargs="+", default=["xla"], choices=ATTENTION_IMPLEMENTATIONS)
-    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
-                        help="how the matmuls compile (policy.gpu_compiler_options)")
-    parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
-                        help="how CUDA-graph kernels are ordered (policy.gpu_compiler_options)")
-    parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
-                        help="whether XLA merges matmuls that share an input (policy.gpu_compiler_options)")
+    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=GEMMS,
+                        help="how the matmuls compile (gpu_compiler_options)")
+    parser.add_argument("--graphs", nargs="+", default=["serial"], choices=GRAPHS,
+                        help="how CUDA-graph kernels are ordered (gpu_compiler_options)")
+    parser.add_argument("--dots", nargs="+", default=["separate"], choices=DOTS,
+                        help="whether XLA merges matmuls that share an input (gpu_compiler_options)")
     parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
                         help="the parameters as Policy runs them (cronus.inference_params) or as stored")
     parser.add_argument("--unroll-ddim", action="store_true", help="DDIM steps as straight-line code, not a loop")
@@ -239,8 +243,9 @@ def main() -> None:
     for variant in args.variants:
         config = CronusConfig.from_dict(model_preset(variant))
         for kernels, attention, layout in itertools.product(args.dit_kernels, args.attention, args.layout):
-            model = cronus.CronusVLA(config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=kernels,
-                                     inference_layout=layout == "inference")
+            model = cronus.CronusVLA(config, Implementation(
+                jnp.bfloat16, attention=attention, dit_kernels=kernels, inference_layout=layout == "inference",
+                split_projection_rows=args.split_rows))
             for gemms, graphs, dots, batch in itertools.product(args.gemms, args.graphs, args.dots, args.batches):
                 start = time.perf_counter()
                 compiled = compile_step(model, batch, device, args.unroll_ddim, gemms, graphs, dots)
@@ -266,7 +271,8 @@ def train_rows(args, device: jax.Device) -> None:
                                                                        args.attention, args.batches):
         start = time.perf_counter()
         compiled = compile_train_step(variant, batch, device, layers == "scanned", args.stage,
-                                      remat_policy=None if remat == "none" else remat, attention=attention)
+                                      remat_policy=None if remat == "none" else remat, attention=attention,
+                                      split_rows=args.split_rows)
         hlo_text = compiled.as_text()
         rows.append({"variant": variant, "stage": args.stage, "per_device_batch": batch, "layers": layers,
                      "remat": remat, "attention": attention, "compile_s": time.perf_counter() - start,

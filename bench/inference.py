@@ -40,10 +40,13 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax import policy  # noqa: E402
-from cronus_jax.model import cronus, layers  # noqa: E402
+from cronus_jax.inference.compile import DOTS, GEMMS, GRAPHS, constants_are_hoisted, gpu_compiler_options  # noqa: E402
+from cronus_jax.inference.settings import InferenceSettings  # noqa: E402
+from cronus_jax.inference.step import act_init, act_step  # noqa: E402
+from cronus_jax.model import cronus  # noqa: E402
 from cronus_jax.model.config import DIT_KERNELS, CronusConfig  # noqa: E402
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.config import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.layers import Implementation  # noqa: E402
 from cronus_jax.model.presets import model_preset  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -205,18 +208,18 @@ def analytic_step_flops(params, config: CronusConfig, batch: int, prompt_tokens:
     return float(batch * (frame + 2 * config.diffusion.sample_steps * head))
 
 
-def control_step(model: cronus.CronusVLA, settings: policy.InferenceSettings, unroll: bool, gemms: str = "xla",
+def control_step(model: cronus.CronusVLA, settings: InferenceSettings, unroll: bool, gemms: str = "xla",
                  graphs: str = "serial", dots: str = "separate", closed_params=None):
-    """`policy.act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
-    its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`policy.gpu_compiler_options`).
+    """`act_step` jitted as the bench times it: (params, state, images, ids, mask, rng), state donated,
+    its matmuls and CUDA graphs compiled as `gemms`, `graphs` and `dots` say (`gpu_compiler_options`).
     With `closed_params`, the step closes over them and takes (state, images, ids, mask, rng): JAX then hands them
-    to the program as hoisted constants (`policy.constants_are_hoisted`), prepared once, not checked every call."""
-    options = policy.gpu_compiler_options(gemms, graphs, dots)
+    to the program as hoisted constants (`constants_are_hoisted`), prepared once, not checked every call."""
+    options = gpu_compiler_options(gemms, graphs, dots)
     if closed_params is not None:
-        return jax.jit(lambda s, x, i, m, r: policy.act_step(model, closed_params, s, x, i, m, r, settings,
+        return jax.jit(lambda s, x, i, m, r: act_step(model, closed_params, s, x, i, m, r, settings,
                                                              unroll=unroll), donate_argnums=(0,),
                        compiler_options=options)
-    return jax.jit(lambda p, s, x, i, m, r: policy.act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
+    return jax.jit(lambda p, s, x, i, m, r: act_step(model, p, s, x, i, m, r, settings, unroll=unroll),
                    donate_argnums=(1,), compiler_options=options)
 
 
@@ -236,18 +239,19 @@ def part_times_ms(model, params, images, ids, mask, unroll: bool, iters: int, op
 def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = False, parts: bool = False,
                   kernel_choices: list[tuple[str, str, str, str, str, str]] = (
                       ("xla", "auto", "cublaslt", "serial", "separate", "inference"),),
-                  profile_steps: int = 0, closed_params: bool = False) -> list[dict]:
+                  profile_steps: int = 0, closed_params: bool = False, split_rows: int | None = None) -> list[dict]:
     """Rows for each batch and each (attention, dit_kernels, gemms, graphs, dots, layout) of `kernel_choices`, all on
     the same random weights drawn once (the choices share one parameter tree; the "inference" layout gets it
     through `cronus.inference_params`, as `Policy` does), so a lever and its baseline are compared in one process
     on one card. `closed_params`: each row also times the same step closing over its weights (`control_step`),
-    compiled and timed right after the row, in `closed_*` fields."""
+    compiled and timed right after the row, in `closed_*` fields. `split_rows`: every model's
+    `layers.Implementation.split_projection_rows`."""
     config = CronusConfig.from_dict(model_preset(variant))
-    models = {(attention, dit_kernels, layout): cronus.CronusVLA(
-        config, dtype=jnp.bfloat16, attention_impl=attention, dit_kernels=dit_kernels,
-        inference_layout=layout == "inference") for attention, dit_kernels, *_, layout in kernel_choices}
+    models = {(attention, dit_kernels, layout): cronus.CronusVLA(config, Implementation(
+        jnp.bfloat16, attention=attention, dit_kernels=dit_kernels, inference_layout=layout == "inference",
+        split_projection_rows=split_rows)) for attention, dit_kernels, *_, layout in kernel_choices}
     start = time.perf_counter()
-    stored_params = jax.block_until_ready(random_params(cronus.CronusVLA(config, dtype=jnp.bfloat16), jnp.bfloat16))
+    stored_params = jax.block_until_ready(random_params(cronus.CronusVLA(config, Implementation(jnp.bfloat16)), jnp.bfloat16))
     print(f"# {variant}: random weights drawn in {time.perf_counter() - start:.1f} s", file=sys.stderr, flush=True)
     weight_bytes = used_weight_bytes(stored_params, config, 2)
     streamed_bytes = used_weight_bytes(stored_params, config, 2, dit_reads=config.diffusion.sample_steps)
@@ -262,8 +266,8 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         images = jax.random.uniform(jax.random.key(1), (batch, s, s, 3), jnp.float32)
         ids = jax.random.randint(jax.random.key(2), (batch, PROMPT_TOKENS), 0, min(1000, config.llm.vocab_size))
         mask = jnp.ones((batch, PROMPT_TOKENS), bool)
-        settings = policy.InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
-        state = policy.act_init(batch, config, 7, settings)
+        settings = InferenceSettings()  # the paper's: DDIM 10, guidance 1.5, ensemble of 7
+        state = act_init(batch, config, 7, settings)
         step = control_step(model, settings, unroll, gemms, graphs, dots)
         start = time.perf_counter()
         compiled = step.lower(params, state, images, ids, mask, jax.random.key(3)).compile()
@@ -284,7 +288,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
         median, p10, p90 = spread(times)
         rows.append({"variant": variant, "batch": batch, "unroll_ddim": unroll, "attention": attention,
                      "dit_kernels": dit_kernels, "gemms": gemms, "graphs": graphs, "dots": dots,
-                     "layout": layout, "split_rows": layers.SPLIT_PROJECTION_ROWS,
+                     "layout": layout, "split_rows": split_rows,
                      "median_ms": 1e3 * median, "actions_finite": bool(jnp.all(jnp.isfinite(carried["action"]))),
                      "p10_ms": 1e3 * p10, "p90_ms": 1e3 * p90,
                      "steps_per_s": batch / median, "flops": analytic_step_flops(stored_params, config, batch),
@@ -299,7 +303,7 @@ def bench_variant(variant: str, batches: list[int], iters: int, unroll: bool = F
                      "planned_memory_gib": compiled_memory_gib(compiled.memory_analysis())})
         if parts:
             rows[-1].update(part_times_ms(model, params, images, ids, mask, unroll, iters,
-                                          policy.gpu_compiler_options(gemms, graphs, dots)))
+                                          gpu_compiler_options(gemms, graphs, dots)))
         rows[-1].update(round_trip_ms((params, carried["state"], images, ids, mask, jnp.float32(0)), iters))
         if closed_params:
             rows[-1].update(closed_params_fields(model, settings, unroll, (gemms, graphs, dots), params, carried,
@@ -342,26 +346,17 @@ def closed_params_fields(model, settings, unroll: bool, kernel_options: tuple, p
 def require_hoisted_constants(parser: argparse.ArgumentParser, what: str) -> None:
     """Stop with a usage error unless JAX hoists closed-over constants, without which closed-over weights would be
     embedded in the program."""
-    if not policy.constants_are_hoisted():
+    if not constants_are_hoisted():
         parser.error(f"{what} needs JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS=1 set before JAX is imported (this script sets "
                      "it unless the environment says otherwise); without it the weights would be embedded in the "
                      "program.")
 
 
-class _SetSplitRows(argparse.Action):
-    """Sets `layers.SPLIT_PROJECTION_ROWS` as the flag is parsed, before anything is traced."""
-
-    def __call__(self, parser, namespace, value, option_string=None):
-        layers.SPLIT_PROJECTION_ROWS = value
-        setattr(namespace, self.dest, value)
-
-
 def add_split_rows_argument(parser: argparse.ArgumentParser) -> None:
-    """--split-rows: `layers.SPLIT_PROJECTION_ROWS` for the whole run, set when the flag is parsed."""
-    parser.add_argument("--split-rows", type=int, default=layers.SPLIT_PROJECTION_ROWS, action=_SetSplitRows,
-                        help="layers.SPLIT_PROJECTION_ROWS for the whole run (it is read when a program is traced): "
-                             "from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
-                             "weight's columns (default: never)")
+    """--split-rows: `layers.Implementation.split_projection_rows` of every model the bench builds."""
+    parser.add_argument("--split-rows", type=int, default=None,
+                        help="from this many rows on, a fused q/k/v projection runs as one matmul per block of its "
+                             "weight's columns (layers.Implementation.split_projection_rows; default: never)")
 
 
 TABLE = [("variant", "variant", "8"), ("batch", "batch", "5d"), ("attention", "attention", ">9"),
@@ -387,14 +382,14 @@ def main() -> None:
                         help="reduce: the DiT attentions as XLA's fused products and sums; pallas: as Pallas kernels; "
                              "auto (Policy's default): pallas on a GPU; elsewhere reduce up to batch 8, xla's matmuls "
                              "past it")
-    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=policy.GEMMS,
-                        help="cublaslt: every matmul a cuBLASLt call with its epilogue (policy.gpu_compiler_options)")
-    parser.add_argument("--graphs", nargs="+", default=["serial"], choices=policy.GRAPHS,
+    parser.add_argument("--gemms", nargs="+", default=["cublaslt"], choices=GEMMS,
+                        help="cublaslt: every matmul a cuBLASLt call with its epilogue (gpu_compiler_options)")
+    parser.add_argument("--graphs", nargs="+", default=["serial"], choices=GRAPHS,
                         help="concurrent: CUDA-graph kernels ordered only by the buffers they share "
-                             "(policy.gpu_compiler_options)")
-    parser.add_argument("--dots", nargs="+", default=["separate"], choices=policy.DOTS,
+                             "(gpu_compiler_options)")
+    parser.add_argument("--dots", nargs="+", default=["separate"], choices=DOTS,
                         help="merged: XLA's dot merger, which copies the weights it joins every step "
-                             "(policy.gpu_compiler_options)")
+                             "(gpu_compiler_options)")
     parser.add_argument("--layout", nargs="+", default=["inference"], choices=LAYOUTS,
                         help="the parameters as Policy runs them (cronus.inference_params) or as stored")
     add_split_rows_argument(parser)
@@ -414,7 +409,7 @@ def main() -> None:
         choices = list(itertools.product(args.attention, args.dit_kernels, args.gemms, args.graphs, args.dots,
                                          args.layout))
         rows += bench_variant(variant, args.batches, args.iters, args.unroll_ddim, args.parts, choices, args.profile,
-                              args.closed_params)
+                              args.closed_params, args.split_rows)
     for r in rows:
         r["floor_ms_bytes"] = 1e3 * r["streamed_weight_bytes"] / ceilings["bandwidth_bytes_per_s"]
         r["floor_ms_flops"] = 1e3 * r["flops"] / ceilings["bf16_flops_per_s"]

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax.policy import resize_frames  # noqa: E402
+from cronus_jax.inference.frames import resize_frames  # noqa: E402
 
 
 def median_ms(fn, iters: int = 20) -> float:

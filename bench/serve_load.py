@@ -8,7 +8,7 @@ their requests interleave on the server.
 Per number of clients: the request latencies' p50, p90 and p99 (nearest rank; a request's round trip as its
 client sees it, queueing for the accelerator included), the median of the server's own step time, requests/s over
 the timed rounds, and the requests that failed. The server runs in this process
-on its own threads, as `python -m cronus_jax.serve` runs it (its step closing over the weights), the clients on
+on its own threads, as `python -m cronus_jax.inference.server` runs it (its step closing over the weights), the clients on
 others; warm-up requests, one per instruction, compile the step first. Frames are at the model's resolution. The
 last line printed is the whole result as one JSON object.
 """
@@ -25,14 +25,14 @@ import threading
 import time
 from pathlib import Path
 
-# As `python -m cronus_jax.serve`: the policy's step closes over its weights (policy.constants_are_hoisted).
+# As `python -m cronus_jax.inference.server`: the policy's step closes over its weights (policy.constants_are_hoisted).
 os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from cronus_jax.serve import PolicyClient, make_server  # noqa: E402
+from cronus_jax.inference.server import PolicyClient, make_server  # noqa: E402
 
 INSTRUCTIONS = ("put the carrot on the plate", "stack the green block on the yellow block",
                 "put the spoon on the towel", "put the eggplant in the basket", "open the drawer",
@@ -123,7 +123,7 @@ def tiny_policy(variant: str):
     from cronus_jax.model import cronus
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.presets import model_preset
-    from cronus_jax.policy import Policy
+    from cronus_jax.inference.policy import Policy
 
     config = CronusConfig.from_dict(model_preset(variant))
     return Policy(config, random_params(cronus.CronusVLA(config)), text.ByteTokenizer(), "bytes")
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.requests < 1 or min(args.clients) < 1:
         parser.error(f"--clients {args.clients} and --requests {args.requests}; expected positive counts.")
 
-    from cronus_jax.policy import Policy
+    from cronus_jax.inference.policy import Policy
 
     policy = Policy.load(args.bundle) if args.bundle else tiny_policy(args.config)
     frame_shape = (policy.config.image_size, policy.config.image_size, 3)

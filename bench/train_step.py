@@ -38,7 +38,8 @@ from report import gib, jax_environment, print_table, write_result  # noqa: E402
 from sweep import is_out_of_memory  # noqa: E402
 
 from cronus_jax.model import cronus  # noqa: E402
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, REMAT_POLICIES  # noqa: E402
+from cronus_jax.model.config import ATTENTION_IMPLEMENTATIONS  # noqa: E402
+from cronus_jax.model.layers import REMAT_POLICIES  # noqa: E402
 from cronus_jax.train.config import base_config  # noqa: E402
 from cronus_jax.train.loop import setup  # noqa: E402
 from cronus_jax.train.sharding import put_batch  # noqa: E402
@@ -61,10 +62,10 @@ def analytic_train_flops(params, config, stage: str, batch: int) -> float:
 
 
 def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_policy: str | None,
-                 attention: str = "xla"):
+                 attention: str = "xla", split_rows: int | None = None):
     """The training config this bench and the counting benches run: `batch` samples in all, each layer
     rematerialised keeping what `remat_policy` names, or no remat if it is None, the backbone's attention as
-    `attention`."""
+    `attention`, q/k/v split from `split_rows` rows on (`train.split_projection_rows`; None: never)."""
     config = base_config(stage, variant)
     if stage == "pretrain":
         config.model.num_past_frames = 0
@@ -73,6 +74,7 @@ def bench_config(variant: str, stage: str, batch: int, scan_layers: bool, remat_
     config.train.remat = remat_policy is not None
     config.train.attention = attention
     config.train.remat_policy = remat_policy or config.train.remat_policy
+    config.train.split_projection_rows = split_rows or 0
     return config
 
 
@@ -131,7 +133,7 @@ def main() -> None:
     rows, failure = [], None
     for batch in args.batches:
         config = bench_config(args.variant, args.stage, batch * jax.device_count(), args.scan_layers,
-                              args.remat_policy if args.remat else None, args.attention)
+                              args.remat_policy if args.remat else None, args.attention, args.split_rows)
         if args.depth is not None:
             for stack in ("siglip", "dino", "llm", "decoder"):
                 config.model[stack].depth = args.depth

@@ -3,7 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from cronus_jax.actions import ActionTokenizer
+from cronus_jax.model.action_tokens import ActionTokenizer
+from cronus_jax.inference.step import FeatureFifo, fifo_chunk, fifo_push, fifo_reset
 from cronus_jax.model import cronus
 
 
@@ -41,8 +42,8 @@ def test_append_actions_writes_after_the_last_prompt_token():
     np.testing.assert_array_equal(np.asarray(target), [[0, 0, 0, 1, 1, 0], [0, 0, 1, 1, 0, 0]])
 
 
-def _fifo(past: int, width: int = 2, batch: int = 1) -> cronus.FeatureFifo:
-    return cronus.FeatureFifo(jnp.zeros((batch, past, width)), jnp.zeros((batch,), jnp.int32))
+def _fifo(past: int, width: int = 2, batch: int = 1) -> FeatureFifo:
+    return FeatureFifo(jnp.zeros((batch, past, width)), jnp.zeros((batch,), jnp.int32))
 
 
 def test_fifo_front_pads_with_the_current_then_the_oldest_feature():
@@ -50,9 +51,9 @@ def test_fifo_front_pads_with_the_current_then_the_oldest_feature():
     f = [jnp.full((1, 2), float(i + 1)) for i in range(5)]
     seen = []
     for i in range(5):
-        chunk = cronus.fifo_chunk(fifo, f[i])
+        chunk = fifo_chunk(fifo, f[i])
         seen.append(np.asarray(chunk)[0, :, 0].tolist())
-        fifo = cronus.fifo_push(fifo, f[i])
+        fifo = fifo_push(fifo, f[i])
     assert seen == [
         [1, 1, 1, 1],  # first step: the current feature everywhere
         [1, 1, 1, 2],  # one stored: front-padded with the oldest stored (1)
@@ -65,14 +66,14 @@ def test_fifo_front_pads_with_the_current_then_the_oldest_feature():
 def test_fifo_reset_is_per_row():
     fifo = _fifo(2, batch=2)
     for v in (1.0, 2.0, 3.0):
-        fifo = cronus.fifo_push(fifo, jnp.full((2, 2), v))
-    fifo = cronus.fifo_reset(fifo, jnp.array([True, False]))
-    chunk = np.asarray(cronus.fifo_chunk(fifo, jnp.full((2, 2), 9.0)))[:, :, 0]
+        fifo = fifo_push(fifo, jnp.full((2, 2), v))
+    fifo = fifo_reset(fifo, jnp.array([True, False]))
+    chunk = np.asarray(fifo_chunk(fifo, jnp.full((2, 2), 9.0)))[:, :, 0]
     np.testing.assert_array_equal(chunk, [[9, 9, 9], [2, 3, 9]])
 
 
 def test_fifo_without_past_frames():
     fifo = _fifo(0)
-    chunk = cronus.fifo_chunk(fifo, jnp.ones((1, 2)))
+    chunk = fifo_chunk(fifo, jnp.ones((1, 2)))
     assert chunk.shape == (1, 1, 2)
-    assert cronus.fifo_push(fifo, jnp.ones((1, 2))).history.shape == (1, 0, 2)
+    assert fifo_push(fifo, jnp.ones((1, 2))).history.shape == (1, 0, 2)

@@ -41,13 +41,14 @@ def test_inference_bench_reports_latency_floors_and_flops():
     result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "2", "--iters", "3", "--profile", "2",
                        "--dit-kernels", "xla", "reduce")
     assert result["device"] == "cpu" and _positive(result["ceilings"]["bandwidth_bytes_per_s"])
-    from cronus_jax import policy
+    from cronus_jax.inference.settings import InferenceSettings
+    from cronus_jax.inference.step import act_init
     from cronus_jax.model import cronus
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.presets import model_preset
     config = CronusConfig.from_dict(model_preset("tiny"))
     params = jax.eval_shape(cronus.inference_params, cronus.abstract_params(cronus.CronusVLA(config)))
-    state = jax.eval_shape(lambda: policy.act_init(1, config, 7, policy.InferenceSettings()))
+    state = jax.eval_shape(lambda: act_init(1, config, 7, InferenceSettings()))
     step_arguments = len(jax.tree_util.tree_leaves((params, state))) + 4  # images, ids, mask, one scalar
     assert step_arguments > 100
     # Each batch with each DiT attention, on the same weights: the same arithmetic and bytes, other kernels.
@@ -102,12 +103,13 @@ def test_inference_bench_times_the_step_closing_over_its_weights_as_hoisted_cons
     result = run_bench("inference.py", "--config", "tiny", "--batches", "1", "--iters", "2", "--dit-kernels", "xla",
                        "--closed-params", env=env)
     (row,) = result["rows"]
-    from cronus_jax import policy
+    from cronus_jax.inference.settings import InferenceSettings
+    from cronus_jax.inference.step import act_init
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.presets import model_preset
     config = CronusConfig.from_dict(model_preset("tiny"))
     state_leaves = len(jax.tree_util.tree_leaves(jax.eval_shape(
-        lambda: policy.act_init(1, config, 7, policy.InferenceSettings()))))
+        lambda: act_init(1, config, 7, InferenceSettings()))))
     assert row["closed_arguments"] == state_leaves + 4  # images, ids, mask, the key: no weights
     # Every weight the step reads is still a parameter of the program: at least the ~1,000-minus-unused leaves.
     assert row["closed_program_parameters"] > row["arguments"] - 50 > 100
@@ -269,7 +271,7 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
     for row in (xla, pallas, reduce_lt):
         assert sum(row["operations_by_part"].values()) == row["operations"]
         assert sum(row["operations_by_kind"].values()) == row["operations"]
-        # policy.gpu_compiler_options' dots="separate", and Policy's inference layout: no weights copied
+        # gpu_compiler_options' dots="separate", and Policy's inference layout: no weights copied
         assert row["dots"] == "separate" and row["layout"] == "inference"
         assert row["argument_concatenations"]["count"] == 0
     for row in (xla, pallas):
@@ -306,7 +308,7 @@ def test_gpu_compile_counts_an_h100s_kernels_and_the_fused_dits_cut_the_dits():
 
 
 def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_apart():
-    """`graphs="concurrent"` (policy.gpu_compiler_options) orders CUDA-graph kernels by the buffers they share. Two
+    """`graphs="concurrent"` (gpu_compiler_options) orders CUDA-graph kernels by the buffers they share. Two
     independent matmul chains compiled for an H100 on this CPU: serially the second reuses the first's scratch;
     concurrently each keeps its own, so the plan's scratch doubles. A value XLA does not know is refused."""
     sys.path.insert(0, str(ROOT / "bench"))
@@ -314,7 +316,7 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
     import jax
     import jax.numpy as jnp
 
-    from cronus_jax import policy
+    from cronus_jax.inference.compile import gpu_compiler_options
 
     device = gpu_compile.compile_only_gpu()
     x = jax.ShapeDtypeStruct((256, 1024), jnp.bfloat16, sharding=jax.sharding.SingleDeviceSharding(device))
@@ -328,13 +330,13 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
     def scratch(options):
         return compiled(options).memory_analysis().temp_size_in_bytes
 
-    serial, concurrent = (scratch(policy.gpu_compiler_options(graphs=g)) for g in ("serial", "concurrent"))
-    assert policy.gpu_compiler_options(graphs="serial") == {"xla_gpu_dot_merger_threshold_mb": 0}  # no other
+    serial, concurrent = (scratch(gpu_compiler_options(graphs=g)) for g in ("serial", "concurrent"))
+    assert gpu_compiler_options(graphs="serial") == {"xla_gpu_dot_merger_threshold_mb": 0}  # no other
     assert concurrent == 2 * serial > 0
     # The plan's peak is the inputs, the scalar output and the scratch, in both modes: serially it is XLA's own
     # figure; concurrently XLA's leaves the scratch out.
     inputs = 2 * 256 * 1024 * 2
-    for options, temp in ((None, serial), (policy.gpu_compiler_options(graphs="concurrent"), concurrent)):
+    for options, temp in ((None, serial), (gpu_compiler_options(graphs="concurrent"), concurrent)):
         plan = gpu_compile.planned_memory(compiled(options))
         assert plan["peak_memory_gib"] * 2**30 == inputs + 2 + temp
     assert compiled(None).memory_analysis().peak_memory_in_bytes == inputs + 2 + serial
@@ -344,14 +346,14 @@ def test_concurrent_graphs_reach_the_h100_compile_and_keep_independent_buffers_a
 
 def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
     """XLA's dot merger (`dots="merged"`) joins two matmuls of one input by concatenating their weight matrices,
-    the program's arguments, in a kernel every call; `dots="separate"` (policy.gpu_compiler_options' default)
+    the program's arguments, in a kernel every call; `dots="separate"` (gpu_compiler_options' default)
     keeps the two matmuls. Compiled for an H100 on this CPU; `argument_concatenations` finds that copy."""
     sys.path.insert(0, str(ROOT / "bench"))
     import gpu_compile
     import jax
     import jax.numpy as jnp
 
-    from cronus_jax import policy
+    from cronus_jax.inference.compile import gpu_compiler_options
 
     sharding = jax.sharding.SingleDeviceSharding(gpu_compile.compile_only_gpu())
     x = jax.ShapeDtypeStruct((288, 896), jnp.bfloat16, sharding=sharding)
@@ -361,7 +363,7 @@ def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
         return jax.nn.silu(h @ gate) * (h @ up)
 
     def compiled(dots: str):
-        options = policy.gpu_compiler_options("cublaslt", dots=dots)
+        options = gpu_compiler_options("cublaslt", dots=dots)
         return jax.jit(gated_mlp, compiler_options=options).trace(x, w, w).lower().compile().as_text()
 
     merged, separate = compiled("merged"), compiled("separate")
@@ -370,7 +372,7 @@ def test_separate_dots_keep_the_h100_step_from_copying_its_weights():
     matmuls = [gpu_compile.count(t)["operations_by_kind"]["custom-call:__cublas$lt$matmul"] for t in (merged, separate)]
     assert matmuls == [1, 2]
     with pytest.raises(ValueError, match="dots=.joined.; expected one of separate, merged"):
-        policy.gpu_compiler_options(dots="joined")
+        gpu_compiler_options(dots="joined")
 
 
 def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copies():
@@ -383,7 +385,7 @@ def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copie
     import jax
     import jax.numpy as jnp
 
-    from cronus_jax import policy
+    from cronus_jax.inference.compile import gpu_compiler_options
     from cronus_jax.model.config import CronusConfig
     from cronus_jax.model.llm import DecoderLayer, fuse_projections
     from cronus_jax.model.presets import model_preset
@@ -403,7 +405,7 @@ def test_fused_projections_give_the_h100_layer_fewer_matmuls_and_no_weight_copie
     def compiled(layer, params):
         params = jax.tree_util.tree_map(lambda p: jax.ShapeDtypeStruct(p.shape, jnp.bfloat16, sharding=sharding),
                                         params)
-        step = jax.jit(layer.apply, compiler_options=policy.gpu_compiler_options("cublaslt"))
+        step = jax.jit(layer.apply, compiler_options=gpu_compiler_options("cublaslt"))
         return gpu_compile.count(text := step.trace(params, x, tables, tables, mask).lower().compile().as_text()), text
 
     (fused_count, fused_text), (separate_count, separate_text) = (
@@ -478,7 +480,8 @@ def test_cudnn_dit_compiles_each_attention_into_one_cudnn_kernel_for_an_h100(tin
     import jax.numpy as jnp
 
     from cronus_jax.model import cronus
-    from cronus_jax.policy import gpu_compiler_options
+    from cronus_jax.inference.compile import gpu_compiler_options
+    from cronus_jax.model.layers import Implementation
 
     device = gpu_compile.compile_only_gpu()
     chunk = jax.ShapeDtypeStruct((2, tiny_config.num_frames, tiny_config.llm.width), jnp.bfloat16,
@@ -487,7 +490,7 @@ def test_cudnn_dit_compiles_each_attention_into_one_cudnn_kernel_for_an_h100(tin
     params = gpu_compile.abstract_on(shapes, device, jnp.bfloat16)
 
     def cudnn_calls(kernels):
-        model = cronus.CronusVLA(tiny_config, dtype=jnp.bfloat16, dit_kernels=kernels)
+        model = cronus.CronusVLA(tiny_config, Implementation(jnp.bfloat16, dit_kernels=kernels))
         sample = jax.jit(lambda p, c: cronus.sample_actions(model, p, c, jax.random.key(1)),
                          compiler_options=gpu_compiler_options("cublaslt", "serial"))  # Policy's
         text = sample.lower(params, chunk).compile().as_text()

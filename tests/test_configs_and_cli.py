@@ -149,7 +149,7 @@ def test_forward_tool_runs_the_whole_model_end_to_end():
 
 
 def test_runtime_imports_no_torch_transformers_or_timm():
-    code = ("import sys, cronus_jax.weights.convert, cronus_jax.policy, cronus_jax.serve, cronus_jax.train.loop; "
+    code = ("import sys, cronus_jax.weights.convert, cronus_jax.inference.policy, cronus_jax.inference.server, cronus_jax.train.loop; "
             "print(sorted(m for m in ('torch', 'transformers', 'timm', 'diffusers') if m in sys.modules))")
     out = _run("-c", code)
     assert out.returncode == 0, out.stderr

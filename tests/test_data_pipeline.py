@@ -275,7 +275,7 @@ def test_generate_without_a_simulator_is_one_line(tmp_path, monkeypatch, capsys)
 
 
 def test_tensorflow_stays_out_of_the_runtime():
-    code = ("import sys, cronus_jax.train.loop, cronus_jax.policy, cronus_jax.serve, cronus_jax.data.oxe, "
+    code = ("import sys, cronus_jax.train.loop, cronus_jax.inference.policy, cronus_jax.inference.server, cronus_jax.data.oxe, "
             "cronus_jax.data.generate, cronus_jax.data.synthetic; print('tensorflow' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cronus_jax.data import DatasetError, oxe, resident
+from cronus_jax.data import DatasetError, make_source, oxe, resident
 from cronus_jax.data.synthetic import canonical_episodes
 from cronus_jax.model.config import ConfigError
 from cronus_jax.text import ByteTokenizer
@@ -295,7 +295,7 @@ def test_sim_reader_arrays_generates_once_then_reads_the_cache(tmp_path, monkeyp
                        sim_tasks="carrot_on_plate", sim_max_steps=30, batch_size=2)
     config.model.siglip.image_size = config.model.dino.image_size = S
     p = loop.plan(config)
-    source = loop.make_source(config, p)
+    source = make_source(config.data, p.stage, p.model_config)
     assert isinstance(source, resident.ResidentSource)
     assert calls == [("widowx_bridge", 2, 0, 32, ("carrot_on_plate",), 30, "evaluation", False)]
     key = demos.cache_key("widowx_bridge", ("carrot_on_plate",), 2, 32, 0, 30)
@@ -303,20 +303,20 @@ def test_sim_reader_arrays_generates_once_then_reads_the_cache(tmp_path, monkeyp
     batch = source.batch(0, 2)
     loop.check_batch(batch, p, 0)
     assert batch.images.shape == (2, p.model_config.num_frames, S, S, 3)
-    again = loop.make_source(config, p)
+    again = make_source(config.data, p.stage, p.model_config)
     assert len(calls) == 1  # read from the cache
     for x, y in zip(batch, again.batch(0, 2)):
         np.testing.assert_array_equal(x, y)
     config.data.update(sim_trials="demonstration", sim_diverse=True)  # another set, under another name
-    loop.make_source(config, p)
+    make_source(config.data, p.stage, p.model_config)
     assert calls[-1][-2:] == ("demonstration", True) and len(calls) == 2
     assert (tmp_path / f"{key}-demonstration-diverse.bridge-r1-{S}px.npz").is_file()
     config.data.sim_trials = "all"
     with pytest.raises(ConfigError, match="data.sim_trials='all'; expected one of evaluation, demonstration"):
-        loop.make_source(config, p)
+        make_source(config.data, p.stage, p.model_config)
     config.data.sim_reader = "tfdata"
     with pytest.raises(ConfigError, match=r"data.sim_reader='tfdata'; expected one of \('auto', 'rlds', 'arrays'\)"):
-        loop.make_source(config, p)
+        make_source(config.data, p.stage, p.model_config)
     assert resident.resolve_sim_reader("auto") == "rlds"  # TensorFlow imports on this machine
     monkeypatch.setattr(resident, "tensorflow_imports", lambda: False)
     assert resident.resolve_sim_reader("auto") == "arrays"

@@ -1,11 +1,11 @@
 """The numeric side of the data pipeline, against hand-computed values: gripper conventions, per-dataset
-standardisation, normalisation (equal to cronus_jax.actions), and windows at episode starts and ends."""
+standardisation, normalisation (equal to cronus_jax.inference.actions), and windows at episode starts and ends."""
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cronus_jax.actions import normalize as jax_normalize, unnormalize
+from cronus_jax.inference.actions import normalize as jax_normalize, unnormalize
 from cronus_jax.data import DatasetError, oxe
 from cronus_jax.data.pipeline import Normalizer, action_chunks, normalize, numeric_windows, window_indices
 

@@ -19,7 +19,9 @@ import pytest
 from cronus_jax import robustness
 from cronus_jax.evaluation import policy_loop
 from cronus_jax.evaluation.provenance import params_digest
-from cronus_jax.policy import InferenceSettings, Policy, gpu_compiler_options
+from cronus_jax.inference.compile import gpu_compiler_options
+from cronus_jax.inference.policy import Policy
+from cronus_jax.inference.settings import InferenceSettings
 from cronus_jax.sim import rollout
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -148,7 +148,8 @@ def test_the_record_names_software_device_and_trials(monkeypatch, tmp_path):
 
 
 def test_the_record_of_a_loaded_policy(bundle):
-    from cronus_jax.policy import InferenceSettings, Policy
+    from cronus_jax.inference.policy import Policy
+    from cronus_jax.inference.settings import InferenceSettings
 
     policy = Policy.load(bundle, settings=InferenceSettings(sample_steps=4))
     record = provenance.provenance_record(suite="widowx_bridge", trial_ids=[], seed=0, flags={}, policy=policy,

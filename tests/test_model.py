@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cronus_jax.inference.step import fifo_init, policy_step
 from cronus_jax.model import cronus, diffusion
+from cronus_jax.model.layers import Implementation
 from cronus_jax.model.llm import CausalLM
 
 B, T = 2, 12
@@ -152,7 +154,7 @@ def test_past_frames_get_no_gradient_and_backbone_gradient_equals_constant_histo
 def test_scanned_layers_give_the_unrolled_loss_and_gradients(model, params, prompt, images, loss_and_grads):
     """scan_layers runs every layer stack (both ViTs, split at the feature block, the LLM and the DiT) as
     one lax.scan over stacked parameters, here under remat too: same parameter tree, loss and gradients."""
-    scanned = cronus.CronusVLA(model.config, remat=True, scan_layers=True)
+    scanned = cronus.CronusVLA(model.config, Implementation(remat=True, scan_layers=True))
     assert (jax.tree_util.tree_structure(cronus.abstract_params(scanned))
             == jax.tree_util.tree_structure(params))
     ids, mask = prompt
@@ -264,8 +266,8 @@ def test_guidance_scale_one_equals_the_conditional_prediction(model, params):
 
 def test_policy_step_fills_the_fifo_and_returns_a_chunk(model, params, prompt, images):
     ids, mask = prompt
-    step = jax.jit(lambda p, f, x, r: cronus.policy_step(model, p, f, x, ids, mask, r))
-    fifo = cronus.fifo_init(B, model.config)
+    step = jax.jit(lambda p, f, x, r: policy_step(model, p, f, x, ids, mask, r))
+    fifo = fifo_init(B, model.config)
     for i in range(model.config.num_frames + 1):
         actions, fifo = step(params, fifo, images[:, min(i, model.config.num_frames - 1)], jax.random.key(i))
     assert actions.shape == (B, 16, 7)
@@ -356,7 +358,7 @@ def test_mismatched_frame_count_is_reported(model, params, prompt):
 def test_single_frame_step_rejects_a_frame_stack(model, params, prompt, images):
     ids, mask = prompt
     with pytest.raises(ValueError, match=r"expected \('B', 224, 224, 3\)"):
-        cronus.policy_step(model, params, cronus.fifo_init(B, model.config), images, ids, mask, jax.random.key(0))
+        policy_step(model, params, fifo_init(B, model.config), images, ids, mask, jax.random.key(0))
 
 
 def test_release_guidance_guides_only_the_first_action_dim_chunk_steps(model, params):
@@ -413,7 +415,7 @@ def test_auto_attention_is_cudnn_only_on_an_nvidia_gpu_in_half_precision():
 
 def test_llm_with_cudnn_attention_pads_an_odd_sequence_to_an_even_one(tiny_config, monkeypatch):
     """jax differentiates cuDNN's masked attention only over even sequence lengths, and an LLM sequence is 1 +
-    patches + prompt - 1 tokens, odd for an odd `data.prompt_length`: `CausalLM(attention_impl="cudnn")` hands
+    patches + prompt - 1 tokens, odd for an odd `data.prompt_length`: `CausalLM` with cuDNN's attention hands
     cuDNN one more, masked, token and drops its state, so every real token's state is XLA's. (cuDNN needs a GPU:
     here its calls are recorded and run through XLA's kernel.)"""
     lengths = []
@@ -426,7 +428,7 @@ def test_llm_with_cudnn_attention_pads_an_odd_sequence_to_an_even_one(tiny_confi
     c = tiny_config.llm
     embeds = jax.random.normal(jax.random.key(0), (2, 7, c.width))
     mask = jnp.arange(7)[None, :] < jnp.asarray([7, 4])[:, None]
-    xla_lm, cudnn_lm = CausalLM(c), CausalLM(c, attention_impl="cudnn")
+    xla_lm, cudnn_lm = CausalLM(c), CausalLM(c, Implementation(attention="cudnn"))
     params = xla_lm.init(jax.random.key(1), embeds, mask)
     expected = xla_lm.apply(params, embeds, mask)
     monkeypatch.setattr(jax.nn, "dot_product_attention", recording)
@@ -495,7 +497,7 @@ def test_dit_kernels_sample_the_same_actions_as_xla(tiny_config, model, params, 
     24 or 32 (and for Pallas the 9 condition tokens to 16; with random biases the padding rows are not zero),
     so a mask that let padding in, or a head read from the wrong columns, would show."""
     params = _with_random_dit_biases(params)
-    fused_model = cronus.CronusVLA(tiny_config, dit_kernels=kernels)
+    fused_model = cronus.CronusVLA(tiny_config, Implementation(dit_kernels=kernels))
     chunk = jax.random.normal(jax.random.key(7), (B, tiny_config.num_frames, tiny_config.llm.width))
     sample = jax.jit(lambda m, p, c: cronus.sample_actions(m, p, c, jax.random.key(8)), static_argnums=0)
     reference, fused = sample(model, params, chunk), sample(fused_model, params, chunk)
@@ -519,7 +521,7 @@ def test_auto_dit_kernels_are_pallas_on_a_gpu_and_elsewhere_reduce_up_to_sixteen
         return jnp.zeros((batch, tiny_config.num_frames, tiny_config.llm.width))
 
     def program(kernels, batch):
-        return sample.lower(cronus.CronusVLA(tiny_config, dit_kernels=kernels), params, chunk(batch)).as_text()
+        return sample.lower(cronus.CronusVLA(tiny_config, Implementation(dit_kernels=kernels)), params, chunk(batch)).as_text()
 
     for batch, expected, other in ((8, "reduce", "xla"), (9, "xla", "reduce")):
         auto = program("auto", batch)
@@ -531,7 +533,7 @@ def test_auto_dit_kernels_are_pallas_on_a_gpu_and_elsewhere_reduce_up_to_sixteen
 
     def traced_for_gpu(kernels, batch, dtype=jnp.bfloat16):
         with dit_kernels.lowering_for_gpu():
-            model = cronus.CronusVLA(tiny_config, dtype, dit_kernels=kernels)
+            model = cronus.CronusVLA(tiny_config, Implementation(dtype, dit_kernels=kernels))
             return str(sample_for_gpu.trace(model, params, chunk(batch)).jaxpr)
 
     for batch, off_gpu in ((8, "reduce"), (9, "xla")):
@@ -561,8 +563,8 @@ def test_dit_kernels_in_bf16_are_as_close_to_float32_as_the_xla_blocks(tiny_conf
 
     params = bf16_params(jax.random.key(2))
     exact = jax.jit(DiT(c).apply)(jax.tree_util.tree_map(lambda v: v.astype(jnp.float32), params), *args)
-    xla_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16).apply)(params, *args) - exact))
-    fused_error = jnp.mean(jnp.abs(jax.jit(DiT(c, jnp.bfloat16, kernels=kernels).apply)(params, *args) - exact))
+    xla_error = jnp.mean(jnp.abs(jax.jit(DiT(c, Implementation(jnp.bfloat16)).apply)(params, *args) - exact))
+    fused_error = jnp.mean(jnp.abs(jax.jit(DiT(c, Implementation(jnp.bfloat16, dit_kernels=kernels)).apply)(params, *args) - exact))
     assert 0 < float(xla_error) < 0.01 * float(jnp.max(jnp.abs(exact)))
     assert float(fused_error) <= 1.25 * float(xla_error)
 
@@ -629,10 +631,10 @@ def test_pallas_dit_kernels_refuse_what_they_cannot_run(tiny_config):
     config = dataclasses.replace(tiny_config, decoder=dit)
     expected = r"dit_kernels='pallas' cannot run this DiT: head_dim 24 \(width 96 / heads 4\) must be a power of two"
     with pytest.raises(ValueError, match=expected):
-        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, dit_kernels="pallas"), jax.random.key(0)))
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(config, Implementation(dit_kernels="pallas")), jax.random.key(0)))
     expected = r"dit_kernels 'triton'; expected one of \('xla', 'reduce', 'pallas', 'auto', 'cudnn'\)"
     with pytest.raises(ValueError, match=expected):
-        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, dit_kernels="triton"),
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, Implementation(dit_kernels="triton")),
                                                   jax.random.key(0)))
 
 

@@ -7,6 +7,7 @@ import optax
 import pytest
 
 from cronus_jax.model.config import ConfigError
+from cronus_jax.model.layers import Implementation
 from cronus_jax.train.config import base_config
 from cronus_jax.train.optim import make_optimizer
 
@@ -108,10 +109,10 @@ def test_remat_changes_nothing_but_memory(tiny_config):
 
     expected = jax.tree_util.tree_leaves(grads(plain))
     for remat in (True,) + REMAT_POLICIES[1:]:
-        for a, b in zip(expected, jax.tree_util.tree_leaves(grads(cronus.CronusVLA(tiny_config, remat=remat)))):
+        for a, b in zip(expected, jax.tree_util.tree_leaves(grads(cronus.CronusVLA(tiny_config, Implementation(remat=remat))))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match=r"remat 'dots'; expected True, False or one of \('nothing_saveable'"):
-        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, remat="dots"), jax.random.key(0)))
+        jax.eval_shape(lambda: cronus.init_params(cronus.CronusVLA(tiny_config, Implementation(remat="dots")), jax.random.key(0)))
 
 
 def test_fused_attention_policy_keeps_cudnn_attention_forward_out_of_the_backward_pass(tiny_config):
@@ -131,7 +132,7 @@ def test_fused_attention_policy_keeps_cudnn_attention_forward_out_of_the_backwar
     batch = jax.eval_shape(lambda: synthetic_batch("pretrain", tiny_config, 2))
 
     def forward_kernels(remat):
-        model = cronus.CronusVLA(tiny_config, jnp.bfloat16, remat=remat, attention_impl="cudnn")
+        model = cronus.CronusVLA(tiny_config, Implementation(jnp.bfloat16, remat=remat, attention="cudnn"))
         params = jax.eval_shape(lambda: cronus.init_params(model, jax.random.key(0)))
         loss = lambda p, b: loss_and_metrics(model, "pretrain", p, b, jax.random.key(1))[0]  # noqa: E731
         return str(jax.make_jaxpr(jax.grad(loss))(params, batch)).count(f" {FUSED_ATTENTION_FORWARD}[")

@@ -20,6 +20,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import LLMConfig  # noqa: E402
 from cronus_jax.model.cronus import inference_params  # noqa: E402
+from cronus_jax.model.layers import Implementation
 from cronus_jax.model.llm import CausalLM, fuse_projections  # noqa: E402
 from cronus_jax.weights.hf_llm import llm_config_from_hf, llm_params_from_hf, llm_params_to_hf  # noqa: E402
 
@@ -152,7 +153,7 @@ def test_round_trip_is_exact(case):
 
 def test_fused_projections_match_hf(case):
     """Policy's inference layout: q/k/v and gate/up joined once at load, one matmul each, still HF's model."""
-    fused_model = CausalLM(case.config, fused_projections=True)
+    fused_model = CausalLM(case.config, Implementation(inference_layout=True))
     fused = fuse_projections(case.params)
     expected = jax.eval_shape(
         lambda: fused_model.init(jax.random.key(0), jnp.zeros((1, 3), jnp.int32), jnp.ones((1, 3), bool),
@@ -269,7 +270,7 @@ def test_bf16_heads_multiply_in_bf16_as_hf_does(case):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
     from matmul_dtypes import matmul_flops
 
-    model = CausalLM(case.config, jnp.bfloat16)
+    model = CausalLM(case.config, Implementation(jnp.bfloat16))
     hidden = jnp.asarray(case.hidden, jnp.bfloat16)
     head = lambda h: model.apply({"params": case.params}, h, method=CausalLM.logits)  # noqa: E731
     _, by_shape, _ = matmul_flops(jax.make_jaxpr(head)(hidden).jaxpr)

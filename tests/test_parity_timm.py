@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 from timm.layers import GELUTanh, resample_abs_pos_embed  # noqa: E402
 from timm.models.vision_transformer import VisionTransformer, checkpoint_filter_fn  # noqa: E402
 
-from cronus_jax.model import layers  # noqa: E402
+from cronus_jax.model.layers import Implementation  # noqa: E402
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
 from cronus_jax.model.vision import ViT  # noqa: E402
 from cronus_jax.weights.files import read_state_dict  # noqa: E402
@@ -109,10 +109,10 @@ def _top_level(names):
     return lambda mdl, method: method == "__call__" and mdl.name in names and isinstance(mdl.parent, ViT)
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def run_ours(cfg: ViTConfig, params, pixels):
-    feat, state = ViT(cfg).apply({"params": params}, pixels, mutable=["intermediates"],
-                                 capture_intermediates=_top_level(("norm", "attn_pool")))
+@functools.partial(jax.jit, static_argnames=("cfg", "impl"))
+def run_ours(cfg: ViTConfig, params, pixels, impl: Implementation = Implementation()):
+    feat, state = ViT(cfg, impl).apply({"params": params}, pixels, mutable=["intermediates"],
+                                       capture_intermediates=_top_level(("norm", "attn_pool")))
     inter = state["intermediates"]
     pooled = inter["attn_pool"]["__call__"][0] if cfg.attention_pool else None
     return feat, inter["norm"]["__call__"][0], pooled
@@ -236,25 +236,23 @@ def test_dino_matches_timm(dino, pixels):
     assert np.max(np.abs(np.asarray(run_ours(DINO_CFG, p, jnp.asarray(pixels))[0]) - block)) > 1e-2
 
 
-def test_vits_match_timm_with_each_qkv_block_its_own_matmul(siglip, dino, pixels, monkeypatch):
-    """From `layers.SPLIT_PROJECTION_ROWS` rows on (off by default; here every input), q, k and v come from three
-    matmuls over the fused weight's column blocks instead of one matmul sliced in three: the same model, as timm
-    computes it."""
-    def matmuls(cfg, params, split_rows):
-        monkeypatch.setattr(layers, "SPLIT_PROJECTION_ROWS", split_rows)
-        jax.clear_caches()  # the constant is read while tracing: no trace from before may be reused
-        jaxpr = jax.make_jaxpr(lambda p, x: run_ours(cfg, p, x)[0])(params, jnp.asarray(pixels))
+def test_vits_match_timm_with_each_qkv_block_its_own_matmul(siglip, dino, pixels):
+    """From `Implementation.split_projection_rows` rows on (off by default; here every input), q, k and v come from
+    three matmuls over the fused weight's column blocks instead of one matmul sliced in three: the same model, as
+    timm computes it."""
+    split = Implementation(split_projection_rows=1)
+
+    def matmuls(cfg, params, impl):
+        jaxpr = jax.make_jaxpr(lambda p, x: run_ours(cfg, p, x, impl)[0])(params, jnp.asarray(pixels))
         return str(jaxpr).count("dot_general")
 
     for (_, paths, (block, final, _)), cfg, name in ((siglip, SIGLIP_CFG, "siglip"), (dino, DINO_CFG, "dino")):
         params = vit_params_from_timm(read_state_dict(paths["pt"]), cfg)
-        joined = matmuls(cfg, params, None)
-        assert matmuls(cfg, params, 1) == joined + 2 * DEPTH  # three q/k/v matmuls a block; now split from 1 row
-        feat, normed, _ = run_ours(cfg, params, jnp.asarray(pixels))
+        joined = matmuls(cfg, params, Implementation())
+        assert matmuls(cfg, params, split) == joined + 2 * DEPTH  # three q/k/v matmuls a block; now split from 1 row
+        feat, normed, _ = run_ours(cfg, params, jnp.asarray(pixels), split)
         _close(f"{name} block -2 patches, split projections", feat, block)
         _close(f"{name} final norm, split projections", normed, final)
-    monkeypatch.undo()
-    jax.clear_caches()  # nor may a later test reuse one traced here
 
 
 def test_dino_with_prefix_position_rows_is_folded(pixels):

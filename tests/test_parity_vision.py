@@ -24,6 +24,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cronus_jax.model.config import HALF_MEAN, HALF_STD, IMAGENET_MEAN, IMAGENET_STD, ViTConfig  # noqa: E402
+from cronus_jax.model.layers import Implementation
 from cronus_jax.model.vision import (AttentionPool, FusedFeaturizer, PatchEmbed, ViT,  # noqa: E402
                                      fold_layer_scales, padded_token_count)
 
@@ -289,7 +290,7 @@ def test_dino_with_folded_layer_scales_matches_hf(dino, pixels):
     (`fold_layer_scales`), the same features as HF's, which scales after."""
     _, params, (hs, _, _) = dino
     folded = fold_layer_scales(params)
-    model = ViT(DINO_CFG, folded_layer_scales=True)
+    model = ViT(DINO_CFG, Implementation(inference_layout=True))
     _assert_same_tree(folded, model, jnp.zeros((1, IMAGE, IMAGE, 3)))
     assert "ls1" in params["blocks_0"] and "ls1" not in folded["blocks_0"]
     feat = jax.jit(lambda p, x: model.apply({"params": p}, x))(folded, jnp.asarray(pixels))

@@ -1,5 +1,6 @@
 """Export -> bundle -> Policy, the adaptive ensemble, unnormalisation, and the localhost server."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -12,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cronus_jax import actions as act
-from cronus_jax.policy import Policy
-from cronus_jax.serve import PolicyClient, make_server
+from cronus_jax.inference import actions as act
+from cronus_jax.inference.policy import Policy
+from cronus_jax.inference.server import PolicyClient, make_server
 from cronus_jax.weights import store
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +80,7 @@ def test_centre_crop_equals_tensorflow_crop_and_resize():
     of that area, within one grey level; area 1 is the identity."""
     import tensorflow as tf
 
-    from cronus_jax.policy import center_crop
+    from cronus_jax.inference.frames import center_crop
 
     frames = np.random.default_rng(4).integers(0, 256, (2, 224, 224, 3), dtype=np.uint8)
     for area in (0.9, 0.5):
@@ -136,14 +137,14 @@ def test_server_round_trip_equals_the_in_process_policy(bundle):
 
 
 def test_served_policy_closes_over_its_weights_and_acts_as_the_in_process_one(bundle, tmp_path):
-    """`python -m cronus_jax.serve` has JAX hoist closed-over constants, so its step closes over the weights and a call
+    """`python -m cronus_jax.inference.server` has JAX hoist closed-over constants, so its step closes over the weights and a call
     hands over only the state and inputs; it acts exactly as an in-process Policy that hands them over as arguments
     (this process imported JAX without that setting)."""
     local = Policy.load(bundle)
     assert not local.closes_over_params
     env = {k: v for k, v in os.environ.items() if k != "JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS"}
     with open(tmp_path / "stderr", "w") as stderr:  # a file, not a pipe that JAX's logging could fill and block
-        server = subprocess.Popen([sys.executable, "-m", "cronus_jax.serve", "--bundle", str(bundle), "--port", "0"],
+        server = subprocess.Popen([sys.executable, "-m", "cronus_jax.inference.server", "--bundle", str(bundle), "--port", "0"],
                                   cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True)
     try:
         line = server.stdout.readline()
@@ -160,7 +161,7 @@ def test_served_policy_closes_over_its_weights_and_acts_as_the_in_process_one(bu
 
 
 def test_serve_cli_refuses_bad_inference_settings_in_one_line(bundle, capsys):
-    from cronus_jax.serve import main
+    from cronus_jax.inference.server import main
 
     assert main(["--bundle", str(bundle), "--crop_area", "1.5"]) == 2
     err = capsys.readouterr().err
@@ -185,7 +186,7 @@ def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
     """`Policy(dit_kernels="reduce")` and `"pallas"` (what `serve --dit_kernels ...` and `eval.py --dit_kernels=...`
     load) give the XLA policy's actions, step after step (float32, so rounding does not hide a difference)."""
     xla, *fused = (Policy.load(bundle, dtype=jnp.float32, dit_kernels=k) for k in ("xla", "reduce", "pallas"))
-    assert [policy.model.dit_kernels for policy in fused] == ["reduce", "pallas"]
+    assert [policy.model.impl.dit_kernels for policy in fused] == ["reduce", "pallas"]
     # One training step leaves the zero-initialised final DiT layer near zero, and actions near the noise
     # whatever the blocks compute: give it weights, the same in both.
     final = xla.params["params"]["dit"]["final"]
@@ -196,7 +197,7 @@ def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
         want = xla.step(frame, "push the red block to the green square")
         for policy in fused:
             got = policy.step(frame, "push the red block to the green square")
-            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=policy.model.dit_kernels)
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5, err_msg=policy.model.impl.dit_kernels)
     with pytest.raises(ValueError, match=r"dit_kernels='triton'; expected one of xla, reduce, pallas, auto, cudnn\."):
         Policy.load(bundle, dit_kernels="triton")
     off_gpu = r"dit_kernels='cudnn' needs an NVIDIA GPU \(cuDNN\); this process runs on cpu"
@@ -204,3 +205,29 @@ def test_policy_with_fused_dit_kernels_acts_as_with_xla(bundle):
         Policy.load(bundle, dit_kernels="cudnn")
     with pytest.raises(ValueError, match=r"gemms='cublas'; expected one of xla, cublaslt\."):
         Policy.load(bundle, gemms="cublas")
+
+
+def test_eval_and_the_server_read_the_same_inference_flags():
+    """One binder (`settings.define_flags`/`from_flags`): the same command-line words give eval.py and the server
+    the same PolicyOptions, and a flag either one adds to it exists in both."""
+    from cronus_jax.inference.server import server_flags
+    from cronus_jax.inference.settings import INFERENCE_FLAG_NAMES, PolicyOptions, from_flags
+
+    words = ["--execution=chunk", "--chunk_steps=4", "--crop_area=0.9", "--sample_steps=3", "--clip_denoised",
+             "--unnorm_key=bridge_orig", "--dit_kernels=xla", "--horizon=2"]
+    code = ("import json, sys, eval; from cronus_jax.inference.settings import from_flags; "
+            f"eval.FLAGS(['eval.py'] + {words!r}); print(json.dumps(__import__('dataclasses').asdict(from_flags(eval.FLAGS))))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    from_eval = json.loads(done.stdout.strip().splitlines()[-1])
+    fv = server_flags()
+    fv(["server", *words])
+    served = from_flags(fv)
+    assert from_eval == json.loads(json.dumps(dataclasses.asdict(served)))
+    assert served.settings.execution == "chunk" and served.settings.horizon == 2 and served.settings.clip_denoised
+    assert served.unnorm_key == "bridge_orig" and served.dit_kernels == "xla"
+    defaults = server_flags()
+    defaults(["server"])
+    assert from_flags(defaults) == PolicyOptions()  # the flags' defaults are the policy's
+    assert set(INFERENCE_FLAG_NAMES) <= set(defaults)

@@ -12,8 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-from cronus_jax.policy import Policy, episode_nbytes
-from cronus_jax.serve import MAX_CLIENT_ID, Clients, PolicyClient, make_server
+from cronus_jax.inference.policy import Policy, episode_nbytes
+from cronus_jax.inference.server import MAX_CLIENT_ID, Clients, PolicyClient, make_server
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from serve_load import client_streams, drive_clients, load_row  # noqa: E402

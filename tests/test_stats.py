@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cronus_jax.actions import normalize, unnormalize
+from cronus_jax.inference.actions import normalize, unnormalize
 from cronus_jax.data.stats import cache_key, cached_statistics, dataset_statistics
 
 

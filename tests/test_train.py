@@ -198,7 +198,7 @@ def test_auto_attention_plans_the_implementation_of_the_steps_devices():
     config = _config()
     assert config.train.attention == "auto"
     assert plan(config).attention == "xla"  # CPU devices
-    assert setup(config).model.attention_impl == "xla"
+    assert setup(config).model.impl.attention == "xla"
 
 
 def test_train_cli_reports_a_bad_value_in_one_line(tmp_path):

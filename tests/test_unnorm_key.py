@@ -15,7 +15,8 @@ import pytest
 
 from cronus_jax.evaluation import policy_loop
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import Policy, dataset_statistics
+from cronus_jax.inference.policy import Policy
+from cronus_jax.inference.statistics import dataset_statistics
 from cronus_jax.weights import store
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,7 +11,9 @@ uninterrupted one would.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
+import jax
 import numpy as np
 
 from cronus_jax.model.cronus import PostTrainBatch, PretrainBatch
@@ -142,3 +144,35 @@ def canonical_episodes(layout: str, episodes: int, length: int, image_size: int 
         images = {cam: frames if i == 0 else frames[:, ::-1].copy() for i, cam in enumerate(_CAMERAS[layout])}
         yield {"images": images, "state": state.astype(np.float32), "action": action.astype(np.float32),
                "instruction": INSTRUCTIONS[e % len(INSTRUCTIONS)]}
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticSource:
+    """The training loop's batch source over procedural demonstrations (`data.source=synthetic`)."""
+
+    demos: SyntheticDemos
+    stage: str
+    tokenizer: Any
+    process_index: int = 0
+    process_count: int = 1
+
+    def batch(self, step: int, size: int) -> Any:
+        # every process draws the same global batch and keeps its own rows: cheap for procedural data, and a
+        # run's batches then do not depend on how many processes share it
+        whole = (self.demos.pretrain_batch(step, size * self.process_count, self.tokenizer)
+                 if self.stage == "pretrain" else self.demos.post_train_batch(step, size * self.process_count))
+        lo = self.process_index * size
+        return jax.tree_util.tree_map(lambda x: x[lo:lo + size], whole)
+
+
+def source_from_config(data: Any, stage: str, model_config: Any, process_index: int = 0,
+                       process_count: int = 1) -> SyntheticSource:
+    from cronus_jax.model.cronus import action_tokenizer
+
+    c = model_config
+    demos = SyntheticDemos(SyntheticSpec(
+        episodes=int(data.episodes), episode_length=int(data.episode_length), image_size=c.image_size,
+        num_frames=c.num_frames, chunk_length=c.decoder.chunk_length, action_dim=c.decoder.action_dim,
+        prompt_length=int(data.prompt_length), seed=int(data.seed)))
+    return SyntheticSource(demos, stage, action_tokenizer(c) if stage == "pretrain" else None, process_index,
+                           process_count)

@@ -19,7 +19,7 @@ from cronus_jax.data import oxe
 
 
 def normalize(x: np.ndarray, q01: np.ndarray, q99: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """numpy float32 twin of cronus_jax.actions.normalize (BOUNDS_Q99; unmasked dims pass through)."""
+    """numpy float32 twin of cronus_jax.inference.actions.normalize (BOUNDS_Q99; unmasked dims pass through)."""
     x = np.asarray(x, np.float32)
     q01, q99 = np.asarray(q01, np.float32), np.asarray(q99, np.float32)
     scaled = np.clip(np.float32(2.0) * (x - q01) / (q99 - q01 + np.float32(1e-8)) - np.float32(1.0), -1.0, 1.0)

@@ -20,7 +20,10 @@ import jax.numpy as jnp
 from cronus_jax import robustness
 from cronus_jax.data import DatasetError, oxe
 from cronus_jax.model.config import ConfigError
-from cronus_jax.policy import ActState, Policy, act_init, act_reset, act_step, dataset_statistics, model_frames
+from cronus_jax.inference.frames import model_frames
+from cronus_jax.inference.policy import Policy
+from cronus_jax.inference.statistics import dataset_statistics
+from cronus_jax.inference.step import ActState, act_init, act_reset, act_step
 from cronus_jax.sim.rollout import BatchPolicy
 from cronus_jax.weights import store
 

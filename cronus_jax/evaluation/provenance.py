@@ -90,7 +90,7 @@ def policy_description(policy: Any) -> dict[str, Any]:
     return {"params_digest": params_digest(policy.params), "params_dtype": str(leaves[0].dtype) if leaves else None,
             "unnorm_key": policy.unnorm_key, "statistics_digest": statistics_digest(policy.unnorm_statistics),
             "inference": {**dataclasses.asdict(policy.settings), "attention": policy.attention,
-                          "dit_kernels": policy.model.dit_kernels, "compiler_options": policy.compiler_options}}
+                          "dit_kernels": policy.model.impl.dit_kernels, "compiler_options": policy.compiler_options}}
 
 
 def provenance_record(*, suite: str, trial_ids: Sequence[str], seed: int, flags: Mapping[str, Any],

@@ -234,7 +234,7 @@ def evaluate_policy(name: str, args: argparse.Namespace, step: int | None = None
     from cronus_jax.evaluation.provenance import provenance_record
     from cronus_jax.evaluation.report import write_report
     from cronus_jax.evaluation.sweep import actions_digests, pick_video_runs, plan_runs, trial_records, write_videos
-    from cronus_jax.policy import InferenceSettings
+    from cronus_jax.inference.settings import InferenceSettings
     from cronus_jax.sim import rollout
     from cronus_jax.sim.env import ManipulationEnv
     from cronus_jax.sim.tasks import make_task
@@ -299,7 +299,8 @@ def open_loop_error(name: str, args: argparse.Namespace, arrays: Any, dataset: s
     from cronus_jax.data import oxe, resident
     from cronus_jax.evaluation import policy_loop
     from cronus_jax.model import cronus
-    from cronus_jax.policy import InferenceSettings, model_frames
+    from cronus_jax.inference.frames import model_frames
+    from cronus_jax.inference.settings import InferenceSettings
 
     policy = policy_loop.load_policy(str(Path(args.out) / name), settings=InferenceSettings(
         clip_denoised=args.clip_denoised, crop_area=eval_crop_area(args)))

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import CronusConfig
-from cronus_jax.model.layers import Dtype, dense_init, gelu
+from cronus_jax.model.layers import Dtype, Implementation, dense_init, gelu
 from cronus_jax.model.llm import CausalLM
 from cronus_jax.model.vision import FusedFeaturizer
 
@@ -46,22 +46,14 @@ def last_true_index(mask: jax.Array) -> jax.Array:
 
 
 class Backbone(nn.Module):
-    """`inference_layout`: see `cronus.CronusVLA`."""
-
     config: CronusConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    inference_layout: bool = False
+    impl: Implementation = Implementation()
 
     def setup(self):
         c = self.config
-        self.vision = FusedFeaturizer(c.dino, c.siglip, self.dtype, self.remat, self.attention_impl, self.scan_layers,
-                                      self.inference_layout, name="vision")
-        self.projector = Projector(c.projector, c.llm.width, self.dtype, name="projector")
-        self.llm = CausalLM(c.llm, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.inference_layout,
-                            name="llm")
+        self.vision = FusedFeaturizer(c.dino, c.siglip, self.impl, name="vision")
+        self.projector = Projector(c.projector, c.llm.width, self.impl.dtype, name="projector")
+        self.llm = CausalLM(c.llm, self.impl, name="llm")
 
     def hidden_states(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array
                       ) -> tuple[jax.Array, jax.Array]:

@@ -22,6 +22,9 @@ BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 # Pallas kernels on a GPU, elsewhere by batch size the faster of the first two: `dit.resolved_kernels`), or cuDNN's
 # fused attention (NVIDIA GPUs).
 DIT_KERNELS = ("xla", "reduce", "pallas", "auto", "cudnn")
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")  # the backbone's attention (`layers.attention`)
+# What a config or flag may name: an implementation, or "auto" for `layers.resolve_attention`'s choice.
+ATTENTION_CHOICES = ("auto",) + ATTENTION_IMPLEMENTATIONS
 
 
 class ConfigError(ValueError):

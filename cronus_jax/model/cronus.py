@@ -13,12 +13,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cronus_jax.actions import ActionTokenizer
+from cronus_jax.model.action_tokens import ActionTokenizer
 from cronus_jax.model import diffusion
 from cronus_jax.model.backbone import Backbone
-from cronus_jax.model.config import DIT_KERNELS, CronusConfig
+from cronus_jax.model.config import CronusConfig
 from cronus_jax.model.dit import DiT
-from cronus_jax.model.layers import ATTENTION_IMPLEMENTATIONS, Dtype, check_remat
+from cronus_jax.model.layers import Dtype, Implementation
 from cronus_jax.model.llm import fuse_projections
 from cronus_jax.model.modulator import Modulator
 from cronus_jax.model.vision import fold_layer_scales
@@ -29,44 +29,25 @@ DUMMY_TEXT_LENGTH = 8  # prompt length of the dummy inputs used to build the par
 
 
 class CronusVLA(nn.Module):
-    """`attention_impl`: "xla" everywhere, or "cudnn" for cuDNN's fused attention (NVIDIA GPUs, bf16) in the
-    backbone; the DiT's short sequences (17 tokens, 9 condition tokens) keep XLA's, which was measured faster there
-    (BENCHMARKS.md, Inference).
-    `scan_layers`: every layer stack runs as a `lax.scan` over its stacked parameters (`layers.run_layers`),
-    one layer per stack in the compiled program; the parameters and the results are the same either way.
-    `dit_kernels`: the DiT's attentions as XLA's batched matmuls ("xla"), as XLA's fused products and sums
-    ("reduce"), or as one Pallas kernel each ("pallas", `dit_kernels.py`; inference only): fewer kernels for
-    the launch-bound DDIM loop, see `DiT` and bench/gpu_compile.py; "auto", "pallas" on a GPU and elsewhere by batch
-    (`dit.resolved_kernels`); or
-    "cudnn", one cuDNN kernel each (NVIDIA GPUs, bf16), the DiT's matmul form without its transposes.
-    `remat`: every ViT, LLM and DiT layer recomputed in the backward pass (True), or keeping what a policy of
-    `layers.REMAT_POLICIES` names; the gradients are the same either way.
-    `inference_layout`: runs on the parameters `inference_params` makes from the stored layout, the same model in
-    fewer GPU kernels: the LLM's q/k/v and gate/up matmuls one each, DINOv2's layer scales inside its weights
-    (`Policy`; training and checkpoints keep the stored, importers' layout)."""
+    """`impl` (`layers.Implementation`) says how every part computes: dtype, remat, the backbone's attention
+    ("cudnn": cuDNN's fused kernel; the DiT's short sequences keep XLA's, measured faster there: BENCHMARKS.md,
+    Inference), layer scans, the DiT's kernels (`dit.DiT`; the launch-bound DDIM loop in fewer kernels, see
+    bench/gpu_compile.py), and the inference layout: the parameters `inference_params` makes from the stored layout,
+    the same model in fewer GPU kernels (`Policy`; training and checkpoints keep the stored, importers' layout)."""
 
     config: CronusConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    dit_kernels: str = "xla"
-    inference_layout: bool = False
+    impl: Implementation = Implementation()
+
+    @property
+    def dtype(self) -> Dtype:
+        return self.impl.dtype
 
     def setup(self):
         c = self.config
-        if self.attention_impl not in ATTENTION_IMPLEMENTATIONS:
-            raise ValueError(f"attention_impl {self.attention_impl!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
-        if self.dit_kernels not in DIT_KERNELS:
-            raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
-        check_remat(self.remat)
-        self.backbone = Backbone(c, self.dtype, self.remat, self.attention_impl, self.scan_layers,
-                                 self.inference_layout, name="backbone")
+        self.impl.check()
+        self.backbone = Backbone(c, self.impl, name="backbone")
         self.modulator = Modulator(c.num_div_chunks, c.decoder.width, self.dtype, name="modulator")
-        # "cudnn" is XLA's blocks with cuDNN's attention, one kernel each on the unpadded tokens.
-        cudnn_dit = self.dit_kernels == "cudnn"
-        self.dit = DiT(c.decoder, self.dtype, self.remat, "cudnn" if cudnn_dit else "xla", self.scan_layers,
-                       "xla" if cudnn_dit else self.dit_kernels, name="dit")
+        self.dit = DiT(c.decoder, self.impl, name="dit")
         self.uncondition = self.param("uncondition", nn.initializers.normal(0.02), (c.num_frames, c.llm.width))
 
     def features(self, pixels: jax.Array, token_ids: jax.Array, text_mask: jax.Array) -> jax.Array:
@@ -142,7 +123,7 @@ def abstract_params(model: CronusVLA) -> Params:
 
 
 def inference_params(params: Params) -> Params:
-    """Variables of a `CronusVLA` in the stored layout -> those of `CronusVLA(..., inference_layout=True)`, the same
+    """Variables of a `CronusVLA` in the stored layout -> those of `CronusVLA(config, Implementation(inference_layout=True))`, the same
     model: `llm.fuse_projections`, and `vision.fold_layer_scales` for both ViTs. Done once, outside the step:
     joined inside it, XLA would copy the weights on every call."""
     backbone = params.get("params", {}).get("backbone", {}) if hasattr(params, "get") else {}
@@ -353,54 +334,3 @@ def sampler_draws(config: CronusConfig, rng: jax.Array, rows: int) -> tuple[jax.
 def release_guided_steps(config: CronusConfig) -> int:
     """How many leading chunk actions the official release guides (see `sample_actions`)."""
     return config.decoder.action_dim
-
-
-class FeatureFifo(NamedTuple):
-    """The last M - 1 features per episode, newest at the end; `count` of them are real."""
-
-    history: jax.Array  # (B, M - 1, D)
-    count: jax.Array  # (B,) int32
-
-
-def fifo_init(batch: int, config: CronusConfig, dtype=jnp.float32) -> FeatureFifo:
-    return FeatureFifo(jnp.zeros((batch, config.num_past_frames, config.llm.width), dtype),
-                       jnp.zeros((batch,), jnp.int32))
-
-
-def fifo_reset(fifo: FeatureFifo, done: jax.Array) -> FeatureFifo:
-    """Forget the history of rows where `done` (episode reset or a new instruction)."""
-    return fifo._replace(count=jnp.where(done, 0, fifo.count))
-
-
-def fifo_chunk(fifo: FeatureFifo, current: jax.Array) -> jax.Array:
-    """(B, M, D) chunk for the decoder: missing past slots are front-padded with the oldest stored
-    feature, or with the current one when nothing is stored yet."""
-    p = fifo.history.shape[1]
-    if p == 0:
-        return current[:, None]
-    slot = jnp.arange(p)
-    first_real = p - fifo.count  # (B,)
-    oldest_index = jnp.minimum(first_real, p - 1)
-    oldest = jnp.take_along_axis(fifo.history, oldest_index[:, None, None], axis=1)[:, 0]
-    oldest = jnp.where((fifo.count > 0)[:, None], oldest, current)
-    past = jnp.where((slot[None] >= first_real[:, None])[..., None], fifo.history, oldest[:, None])
-    return jnp.concatenate([past, current[:, None].astype(past.dtype)], axis=1)
-
-
-def fifo_push(fifo: FeatureFifo, current: jax.Array) -> FeatureFifo:
-    p = fifo.history.shape[1]
-    if p == 0:
-        return fifo
-    history = jnp.concatenate([fifo.history[:, 1:], current[:, None].astype(fifo.history.dtype)], axis=1)
-    return FeatureFifo(history, jnp.minimum(fifo.count + 1, p))
-
-
-def policy_step(model: CronusVLA, params: Params, fifo: FeatureFifo, images: jax.Array, token_ids: jax.Array,
-                text_mask: jax.Array, rng: jax.Array, **sample_kwargs) -> tuple[jax.Array, FeatureFifo]:
-    """One control step: a backbone pass on the current frame only, past features from the FIFO, DDIM +
-    guidance -> (normalised action chunk (B, K, A), updated FIFO)."""
-    check_frames(images, model.config, None)
-    current = model.apply(params, to_unit_pixels(images), token_ids, text_mask, method=CronusVLA.features)
-    chunk = fifo_chunk(fifo, current)
-    actions = sample_actions(model, params, chunk, rng, **sample_kwargs)
-    return actions, fifo_push(fifo, current)

@@ -18,8 +18,8 @@ import jax.numpy as jnp
 
 from cronus_jax.model import dit_kernels
 from cronus_jax.model.config import DecoderConfig
-from cronus_jax.model.layers import (Dtype, Mlp, MultiHeadAttention, dense_init, layer_norm, rematerialized,
-                                     run_layers, split_keys_values)
+from cronus_jax.model.layers import (Dtype, Implementation, Mlp, MultiHeadAttention, dense_init, layer_norm,
+                                     rematerialized, run_layers, split_keys_values)
 
 xavier = nn.initializers.xavier_uniform()
 
@@ -63,6 +63,7 @@ class DiTBlock(nn.Module):
     config: DecoderConfig
     dtype: Dtype = jnp.float32
     attention_impl: str = "xla"
+    split_rows: int | None = None  # `layers.MultiHeadAttention`'s
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None, keys_values: Any = None,
@@ -76,7 +77,7 @@ class DiTBlock(nn.Module):
             return layer_norm(c.norm_eps, self.dtype, name, affine=False)
 
         def attn(name: str) -> MultiHeadAttention:
-            return MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, name=name)
+            return MultiHeadAttention(c.heads, self.dtype, xavier, self.attention_impl, self.split_rows, name=name)
 
         x = x + attn("attn")(norm("norm1")(x), key_length=token_length)
         x = x + attn("cross_attn")(norm("norm2")(x), context, keys_values, key_length=context_length)
@@ -113,19 +114,30 @@ def padded_tokens(tokens: int, kernels: str) -> int:
 
 
 class DiT(nn.Module):
-    """`scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
-    `kernels`: the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's fused products and sums, with the
-    tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block is 13 kernels a DDIM step
-    compiled for a GPU, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference only, no gradient;
-    interpreted off the GPU); or "auto": "pallas" on a GPU, elsewhere "reduce" for a few sequences and "xla" for many,
-    each call by its batch (`resolved_kernels`). `attention_impl` (XLA's or cuDNN's) applies to "xla"."""
+    """`impl.dit_kernels` (`layers.Implementation`): the blocks' attentions as XLA's batched matmuls ("xla"); as XLA's
+    fused products and sums, with the tokens padded to a multiple of 8 ("reduce", `layers.reduced_attention`: a block
+    is 13 kernels a DDIM step compiled for a GPU, not 22); or as Pallas kernels ("pallas", `dit_kernels`; inference
+    only, no gradient; interpreted off the GPU); "auto": "pallas" on a GPU, elsewhere "reduce" for a few sequences
+    and "xla" for many, each call by its batch (`resolved_kernels`); or "cudnn": XLA's blocks with cuDNN's attention,
+    one kernel each on the unpadded tokens. The backbone's `impl.attention` does not apply: the DiT's short sequences
+    keep XLA's, measured faster there (BENCHMARKS.md, Inference)."""
 
     config: DecoderConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    kernels: str = "xla"
+    impl: Implementation = Implementation()
+
+    @property
+    def dtype(self) -> Dtype:
+        return self.impl.dtype
+
+    @property
+    def kernels(self) -> str:
+        """The kernels by name, before "auto" is resolved: cuDNN's attention runs in XLA's blocks."""
+        return "xla" if self.impl.dit_kernels == "cudnn" else self.impl.dit_kernels
+
+    @property
+    def attention_impl(self) -> str:
+        """The attention of XLA's blocks."""
+        return "cudnn" if self.impl.dit_kernels == "cudnn" else "xla"
 
     def kernels_for(self, sequences: int) -> str:
         """The kernels a call on `sequences` rows compiles (`resolved_kernels`)."""
@@ -174,9 +186,9 @@ class DiT(nn.Module):
         x = jnp.concatenate([step[:, None], actions], axis=1)
         pos = self.param("pos_embed", nn.initializers.normal(c.width**-0.5), (x.shape[1], c.width))
         x = x + pos.astype(x.dtype)
-        block = rematerialized(DiTBlock, self.remat)
-        blocks = [block(c, self.dtype, kernels if padded else self.attention_impl, name=f"blocks_{i}")
-                  for i in range(c.depth)]
+        block = rematerialized(DiTBlock, self.impl.remat)
+        blocks = [block(c, self.dtype, kernels if padded else self.attention_impl, self.impl.split_projection_rows,
+                        name=f"blocks_{i}") for i in range(c.depth)]
         tokens = x.shape[1]
         if padded:
             # Padded once (padding rows are never attended to), cut at the output, where the slice joins the
@@ -187,7 +199,7 @@ class DiT(nn.Module):
             for block, block_keys_values in zip(blocks, keys_values, strict=True):
                 x = block(x, None, block_keys_values, tokens, context.shape[1])
         else:
-            x = run_layers(blocks, x, context.astype(self.dtype), scan=self.scan_layers and not self.is_initializing())
+            x = run_layers(blocks, x, context.astype(self.dtype), scan=self.impl.scan_layers and not self.is_initializing())
         x = layer_norm(c.norm_eps, self.dtype, "final_norm", affine=False)(x)
         out = nn.Dense(c.action_dim, dtype=self.dtype, kernel_init=nn.initializers.zeros, name="final")(x)
         return out[:, 1:tokens].astype(jnp.float32)

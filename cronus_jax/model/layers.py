@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Sequence
 
@@ -10,14 +11,12 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model import dit_kernels
+from cronus_jax.model.config import ATTENTION_CHOICES, ATTENTION_IMPLEMENTATIONS, DIT_KERNELS
 
 Dtype = Any
 dense_init = nn.initializers.truncated_normal(stddev=0.02)
 
 
-ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
-# What a config or flag may name: an implementation, or "auto" for `resolve_attention`'s choice.
-ATTENTION_CHOICES = ("auto",) + ATTENTION_IMPLEMENTATIONS
 
 
 def resolve_attention(choice: str, device: jax.Device, dtype: Any, head_dims: Sequence[int] = ()) -> str:
@@ -68,6 +67,40 @@ def remat_policy(remat: bool | str) -> Any:
 def check_remat(remat: bool | str) -> None:
     if not isinstance(remat, bool) and remat not in REMAT_POLICIES:
         raise ValueError(f"remat {remat!r}; expected True, False or one of {REMAT_POLICIES}.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Implementation:
+    """How the networks compute, never what: the parameters are the same under every choice and the results equal up
+    to rounding. One value, handed from `CronusVLA` down every stack (backbone, ViTs, LLM, DiT).
+
+    `dtype`: the computation's (parameters stay float32). `remat`: every ViT, LLM and DiT layer recomputed in the
+    backward pass (True), or keeping what a policy of REMAT_POLICIES names. `attention`: the backbone's, "xla" or
+    "cudnn" (cuDNN's fused kernel; NVIDIA GPUs, bf16). `scan_layers`: every layer stack as a `lax.scan` over its
+    stacked parameters (`run_layers`). `dit_kernels`: how the DiT's attentions compile (`dit.DiT`; one of
+    DIT_KERNELS). `inference_layout`: the parameters `cronus.inference_params` makes (the LLM's q/k/v and gate/up
+    one matmul each, DINOv2's layer scales inside its weights). `split_projection_rows`: from this many rows (tokens x
+    sequences) on, a self-attention's q, k and v come from one matmul each (`BlockwiseDense`), as separate arrays that
+    cuDNN's attention takes without a copy; None, the default, never (the split step was measured slower:
+    BENCHMARKS.md, Inference, "Measurements behind the defaults")."""
+
+    dtype: Any = jnp.float32
+    remat: bool | str = False
+    attention: str = "xla"
+    scan_layers: bool = False
+    dit_kernels: str = "xla"
+    inference_layout: bool = False
+    split_projection_rows: int | None = None
+
+    def check(self) -> "Implementation":
+        if self.attention not in ATTENTION_IMPLEMENTATIONS:
+            raise ValueError(f"attention {self.attention!r}; expected one of {ATTENTION_IMPLEMENTATIONS}.")
+        if self.dit_kernels not in DIT_KERNELS:
+            raise ValueError(f"dit_kernels {self.dit_kernels!r}; expected one of {DIT_KERNELS}.")
+        check_remat(self.remat)
+        if self.split_projection_rows is not None and self.split_projection_rows < 1:
+            raise ValueError(f"split_projection_rows {self.split_projection_rows}; expected None or at least 1.")
+        return self
 
 
 def rematerialized(layer: type[nn.Module], remat: bool | str, static_argnums: tuple[int, ...] = ()
@@ -189,15 +222,6 @@ def split_keys_values(kv: jax.Array, heads: int) -> tuple[jax.Array, jax.Array]:
     return tuple(jnp.split(kv.reshape(b, c, 2 * heads, double_width // (2 * heads)), 2, axis=2))
 
 
-# From this many rows (tokens x sequences) on, a fused q/k/v projection runs as one matmul per column block of its
-# weight, so q, k and v come out as separate arrays instead of as slices of one output, which cuDNN's attention
-# takes only after a copy (gigabytes a qwen05b inference step at batch 64). None: never. Off by default: the split
-# step was measured slower than the joined one (BENCHMARKS.md, Inference, "Measurements behind the defaults"), and its
-# training step had not compiled by well past the joined one's time. Read when a program is traced, so set it
-# before tracing (the benches' --split-rows).
-SPLIT_PROJECTION_ROWS: int | None = None
-
-
 class BlockwiseDense(nn.Dense):
     """`nn.Dense` (same parameters, same values) whose output comes as `blocks` equal column blocks, each from a
     matmul of its own."""
@@ -215,8 +239,8 @@ class BlockwiseDense(nn.Dense):
 
 class MultiHeadAttention(nn.Module):
     """Fused-qkv self-attention (timm layout: `qkv`, `proj`), or cross-attention (`q`, `kv`, `proj`). From
-    SPLIT_PROJECTION_ROWS rows on (if set), the self-attention's q, k and v come from one matmul each
-    (`BlockwiseDense`).
+    `split_rows` rows on (if set; `Implementation.split_projection_rows`), the self-attention's q, k and v come from
+    one matmul each (`BlockwiseDense`).
 
     `attention_impl`: as `attention`'s; "reduce" (the DiT's `kernels="reduce"`): `reduced_attention`; or "pallas"
     (the DiT's `kernels="pallas"`): one Pallas kernel reading the heads from the fused projections
@@ -227,6 +251,7 @@ class MultiHeadAttention(nn.Module):
     dtype: Dtype = jnp.float32
     kernel_init: Any = dense_init
     attention_impl: str = "xla"
+    split_rows: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None = None, keys_values: Any = None,
@@ -254,7 +279,7 @@ class MultiHeadAttention(nn.Module):
                                              head_offsets=offsets, key_length=key_length)
             return dense(width, "proj")(out)
         if context is None and keys_values is None:
-            if SPLIT_PROJECTION_ROWS is not None and b * t >= SPLIT_PROJECTION_ROWS:
+            if self.split_rows is not None and b * t >= self.split_rows:
                 blocks = BlockwiseDense(3 * width, dtype=self.dtype, kernel_init=self.kernel_init, name="qkv")(x)
                 q, k, v = (block.reshape(b, t, self.heads, head_dim) for block in blocks)
             else:

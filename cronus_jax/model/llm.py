@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import LLMConfig
-from cronus_jax.model.layers import Dtype, attention, dense_init, rematerialized, run_layers
+from cronus_jax.model.layers import Dtype, Implementation, attention, dense_init, rematerialized, run_layers
 
 
 class RMSNorm(nn.Module):
@@ -86,21 +86,20 @@ class DecoderLayer(nn.Module):
 
 
 class CausalLM(nn.Module):
-    """`scan_layers`: apply the layers as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
-    `fused_projections`: see `DecoderLayer`."""
+    """`impl` (`layers.Implementation`): its `inference_layout` means fused projections (`DecoderLayer`)."""
 
     config: LLMConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    fused_projections: bool = False
+    impl: Implementation = Implementation()
+
+    @property
+    def dtype(self) -> Dtype:
+        return self.impl.dtype
 
     def setup(self):
         c = self.config
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=dense_init, name="embed_tokens")
-        layer = rematerialized(DecoderLayer, self.remat)
-        self.layers = [layer(c, self.dtype, self.attention_impl, self.fused_projections, name=f"layers_{i}")
+        layer = rematerialized(DecoderLayer, self.impl.remat)
+        self.layers = [layer(c, self.dtype, self.impl.attention, self.impl.inference_layout, name=f"layers_{i}")
                        for i in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype, name="norm")
         if not c.tie_embeddings:
@@ -117,14 +116,14 @@ class CausalLM(nn.Module):
         """
         mask = mask.astype(bool)
         length = embeds.shape[1]
-        if self.attention_impl == "cudnn" and length % 2:
+        if self.impl.attention == "cudnn" and length % 2:
             # jax differentiates cuDNN's masked attention only over even lengths (the mask becomes a bias): one
             # more padding token, whose state is dropped, rather than a step that fails to compile.
             embeds, mask = jnp.pad(embeds, ((0, 0), (0, 1), (0, 0))), jnp.pad(mask, ((0, 0), (0, 1)))
         positions = jnp.maximum(jnp.cumsum(mask, axis=-1) - 1, 0)
         cos, sin = rotary_tables(positions, self.config.head_dim, self.config.rope_theta)
         x = embeds.astype(self.dtype)
-        x = run_layers(self.layers, x, cos, sin, mask, scan=self.scan_layers and not self.is_initializing())
+        x = run_layers(self.layers, x, cos, sin, mask, scan=self.impl.scan_layers and not self.is_initializing())
         return self.norm(x)[:, :length]
 
     def logits(self, hidden: jax.Array) -> jax.Array:

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 
 from cronus_jax.model.config import ViTConfig
-from cronus_jax.model.layers import (Dtype, LayerScale, Mlp, MultiHeadAttention, dense_init, layer_norm,
-                                     rematerialized, run_layers)
+from cronus_jax.model.layers import (Dtype, Implementation, LayerScale, Mlp, MultiHeadAttention, dense_init,
+                                     layer_norm, rematerialized, run_layers)
 
 
 def padded_token_count(images: int, tokens: int, attention_impl: str = "xla") -> int:
@@ -35,6 +35,7 @@ class ViTBlock(nn.Module):
     dtype: Dtype = jnp.float32
     attention_impl: str = "xla"
     folded_layer_scales: bool = False
+    split_rows: int | None = None  # `layers.MultiHeadAttention`'s
 
     @nn.compact
     def __call__(self, x: jax.Array, key_length: int | None = None) -> jax.Array:
@@ -46,7 +47,8 @@ class ViTBlock(nn.Module):
             return LayerScale(c.layer_scale, name=name)(y) if scaled else y
 
         h = layer_norm(c.norm_eps, self.dtype, "norm1")(x)
-        attn = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, name="attn")
+        attn = MultiHeadAttention(c.heads, self.dtype, attention_impl=self.attention_impl, split_rows=self.split_rows,
+                                  name="attn")
         x = x + residual(attn(h, key_length=key_length), "ls1")
         h = layer_norm(c.norm_eps, self.dtype, "norm2")(x)
         return x + residual(Mlp(c.mlp_dim, c.gelu_approximate, self.dtype, name="mlp")(h), "ls2")
@@ -104,25 +106,21 @@ class PatchEmbed(nn.Module):
 class ViT(nn.Module):
     """Patch-14 ViT. Returns the patch tokens (no class/register tokens) of block `feature_block`.
 
-    `scan_layers`: apply the blocks as a `lax.scan` (see `layers.run_layers`); same parameters, same result.
-    `folded_layer_scales`: see `ViTBlock`.
+    `impl` (`layers.Implementation`): its `inference_layout` means the layer scales are folded into the weights
+    (`ViTBlock`, `fold_layer_scales`).
     """
 
     config: ViTConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    folded_layer_scales: bool = False
+    impl: Implementation = Implementation()
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         """pixels: (N, H, W, 3) float in [0, 1], already at `config.image_size`."""
-        c = self.config
+        c, impl = self.config, self.impl
         mean = jnp.asarray(c.pixel_mean, jnp.float32)
         std = jnp.asarray(c.pixel_std, jnp.float32)
-        x = ((pixels.astype(jnp.float32) - mean) / std).astype(self.dtype)
-        x = PatchEmbed(c.width, c.patch_size, self.dtype, name="patch_embed")(x)
+        x = ((pixels.astype(jnp.float32) - mean) / std).astype(impl.dtype)
+        x = PatchEmbed(c.width, c.patch_size, impl.dtype, name="patch_embed")(x)
         n = x.shape[0]
         pos = self.param("pos_embed", dense_init, (1, c.num_patches, c.width))
         x = x + pos.astype(x.dtype)
@@ -137,22 +135,22 @@ class ViT(nn.Module):
             x = jnp.concatenate([jnp.broadcast_to(prefix, (n,) + prefix.shape[1:]), x], axis=1)
 
         tokens = x.shape[1]
-        padded = padded_token_count(n, tokens, self.attention_impl)
+        padded = padded_token_count(n, tokens, impl.attention)
         x = jnp.pad(x, ((0, 0), (0, padded - tokens), (0, 0)))
         key_length = tokens if padded > tokens else None
 
-        block = rematerialized(ViTBlock, self.remat, static_argnums=(2,))
-        blocks = [block(c, self.dtype, self.attention_impl, self.folded_layer_scales, name=f"blocks_{i}")
-                  for i in range(c.depth)]
-        scan = self.scan_layers and not self.is_initializing()
+        block = rematerialized(ViTBlock, impl.remat, static_argnums=(2,))
+        blocks = [block(c, impl.dtype, impl.attention, impl.inference_layout, impl.split_projection_rows,
+                        name=f"blocks_{i}") for i in range(c.depth)]
+        scan = impl.scan_layers and not self.is_initializing()
         split = c.feature_block % c.depth + 1
         x = run_layers(blocks[:split], x, key_length, scan=scan)
         feature = x[:, c.num_prefix_tokens:tokens]
         x = run_layers(blocks[split:], x, key_length, scan=scan)
-        x = layer_norm(c.norm_eps, self.dtype, "norm")(x[:, :tokens])
+        x = layer_norm(c.norm_eps, impl.dtype, "norm")(x[:, :tokens])
         if c.attention_pool:
             # One query: nothing for cuDNN to fuse, and jax differentiates its attention for even lengths only.
-            AttentionPool(c, self.dtype, "xla", name="attn_pool")(x)
+            AttentionPool(c, impl.dtype, "xla", name="attn_pool")(x)
         return feature
 
 
@@ -161,24 +159,19 @@ class FusedFeaturizer(nn.Module):
 
     dino: ViTConfig
     siglip: ViTConfig
-    dtype: Dtype = jnp.float32
-    remat: bool | str = False
-    attention_impl: str = "xla"
-    scan_layers: bool = False
-    folded_layer_scales: bool = False
+    impl: Implementation = Implementation()
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
         def vit(config: ViTConfig, name: str) -> ViT:
-            return ViT(config, self.dtype, self.remat, self.attention_impl, self.scan_layers, self.folded_layer_scales,
-                       name=name)
+            return ViT(config, self.impl, name=name)
 
         dino, siglip = vit(self.dino, "dino")(pixels), vit(self.siglip, "siglip")(pixels)
         return jnp.concatenate([dino, siglip], axis=-1)
 
 
 def fold_layer_scales(vit_params: dict) -> dict:
-    """A `ViT`'s parameters -> those of `ViT(..., folded_layer_scales=True)`, the same function: each block's layer
+    """A `ViT`'s parameters -> those of `ViT(..., Implementation(inference_layout=True))`, the same function: each block's layer
     scales multiplied into the output columns (and biases) of the matmul before them, `attn/proj` for `ls1` and
     `mlp/fc2` for `ls2`, in float32. A ViT without layer scales (SigLIP) is returned unchanged."""
     folded = dict(vit_params)

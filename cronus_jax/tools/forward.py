@@ -18,6 +18,7 @@ import numpy as np
 from ml_collections import config_flags
 
 from cronus_jax.cli import run
+from cronus_jax.inference.step import fifo_init, policy_step
 from cronus_jax.model import cronus
 from cronus_jax.model.config import ConfigError, CronusConfig
 from cronus_jax.text import ByteTokenizer, encode_prompt, pad_batch
@@ -74,8 +75,8 @@ def main(argv):
     grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree_util.tree_leaves(grads)))
     report["stage2"] = {"images": list(frames.shape), "loss": float(loss), "grad_norm": float(grad_norm)}
 
-    step = jax.jit(lambda p, fifo, img, r: cronus.policy_step(model, p, fifo, img, ids, mask, r))
-    fifo = cronus.fifo_init(1, model_config)
+    step = jax.jit(lambda p, fifo, img, r: policy_step(model, p, fifo, img, ids, mask, r))
+    fifo = fifo_init(1, model_config)
     steps = []
     for i in range(3):
         t0 = time.perf_counter()

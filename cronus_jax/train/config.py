@@ -26,7 +26,7 @@ FIELD_DOMAINS = {
              "shuffle_buffer": NON_NEGATIVE_INT,  # 0 or 1: no shuffling
              "threads": POSITIVE_INT, "ram_budget_gb": POSITIVE, "prefetch": POSITIVE_INT},
     "train": {"steps": POSITIVE_INT, "log_every": POSITIVE_INT, "checkpoint_every": POSITIVE_INT,
-              "keep_last": POSITIVE_INT,
+              "keep_last": POSITIVE_INT, "split_projection_rows": NON_NEGATIVE_INT,
               "keep_every": Domain(integer=True, low=1, none_means="only the last train.keep_last are kept")},
 }
 
@@ -106,6 +106,8 @@ def base_config(stage: str, variant: str) -> ml_collections.ConfigDict:
     c.train.scan_layers = False
     # The backbone's attention: "auto" (cuDNN's fused kernel on an NVIDIA GPU in bf16, else XLA's), "xla" or "cudnn".
     c.train.attention = "auto"
+    # From this many rows on, a self-attention's q, k and v as one matmul each (layers.Implementation); 0: never.
+    c.train.split_projection_rows = 0
     c.train.log_every = 10
     c.train.checkpoint_every = 1000
     c.train.keep_last = 3

@@ -3,7 +3,7 @@
     python -m cronus_jax.train.export --workdir runs/x --out bundle/
 
 The bundle is a weights directory (`config.json` + orbax params) of kind "bundle", which
-`cronus_jax.policy.Policy.load` and `python -m cronus_jax.serve` read.
+`cronus_jax.inference.Policy.load` and `python -m cronus_jax.inference.server` read.
 """
 
 from __future__ import annotations

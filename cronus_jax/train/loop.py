@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import jax
-import ml_collections
 import jax.numpy as jnp
 import numpy as np
 
+from cronus_jax.data import make_source
 from cronus_jax.model import cronus
-from cronus_jax.model.config import ConfigError, CronusConfig
-from cronus_jax.model.layers import ATTENTION_CHOICES, REMAT_POLICIES, resolve_attention
+from cronus_jax.model.config import ATTENTION_CHOICES, ConfigError, CronusConfig
+from cronus_jax.model.layers import REMAT_POLICIES, Implementation, resolve_attention
 from cronus_jax.train import checkpoint, optim, sharding
 from cronus_jax.train.config import check_domains
 from cronus_jax.train.state import STAGES, TrainState, init_state, train_step
@@ -79,62 +79,6 @@ def plan(config: Any, devices=None) -> Plan:
     return Plan(config.stage, model_config, steps, batch, batch // processes, dtype,
                 resolve_attention(config.train.attention, first_device, dtype,
                                   model_config.backbone_head_dims))
-
-
-DATA_SOURCES = ("sim", "synthetic", "rlds", "lerobot")
-
-
-def make_source(config: Any, p: Plan) -> BatchSource:
-    if config.data.source not in DATA_SOURCES:
-        raise ConfigError(f"data.source={config.data.source!r}; expected one of {DATA_SOURCES}.")
-    from cronus_jax.data import resident  # TensorFlow-free
-
-    reader = resident.check_sim_reader(str(config.data.get("sim_reader", "auto")))
-    # "arrays": demonstrations generated in this process and batched on the device, with no TensorFlow
-    if config.data.source == "sim" and resident.resolve_sim_reader(reader) == "arrays":
-        return resident.source_from_config(config.data, p.stage, p.model_config, jax.process_index(),
-                                           jax.process_count())
-    if config.data.source in ("rlds", "lerobot", "sim"):  # a LeRobot dataset goes through the RLDS pipeline
-        from cronus_jax.data.pipeline import source_from_config  # imports TensorFlow, so only when asked for
-
-        data = config.data
-        if data.source == "sim":  # generated (once) MJX expert demonstrations, read as any RLDS dataset
-            from cronus_jax.data.demos import ensure_demos
-
-            tasks = tuple(t for t in str(data.sim_tasks).split(",") if t)
-            root, name = ensure_demos(str(data.dir), str(data.sim_suite), tasks, int(data.episodes),
-                                      int(data.sim_image_size), int(data.seed), int(data.sim_max_steps),
-                                      data.sim_trials, data.sim_diverse)
-            data = ml_collections.ConfigDict(data.to_dict())
-            data.dir, data.datasets = root, f"{name}:1.0"
-        # each process reads its own part of every dataset and yields its p.local_batch rows of the batch
-        return source_from_config(data, p.stage, p.model_config, jax.process_index(), jax.process_count())
-    from cronus_jax.data.synthetic import SyntheticDemos, SyntheticSpec
-
-    c = p.model_config
-    demos = SyntheticDemos(SyntheticSpec(
-        episodes=int(config.data.episodes), episode_length=int(config.data.episode_length),
-        image_size=c.image_size, num_frames=c.num_frames, chunk_length=c.decoder.chunk_length,
-        action_dim=c.decoder.action_dim, prompt_length=int(config.data.prompt_length),
-        seed=int(config.data.seed)))
-    if p.stage == "pretrain":
-        tokenizer = cronus.action_tokenizer(c)
-        make = lambda step, size: demos.pretrain_batch(step, size, tokenizer)  # noqa: E731
-    else:
-        make = demos.post_train_batch
-    # every process draws the same global batch and keeps its own rows: cheap for procedural data, and a
-    # run's batches then do not depend on how many processes share it
-    index, count = jax.process_index(), jax.process_count()
-    return _Source(lambda step, size: jax.tree_util.tree_map(
-        lambda x: x[index * size:(index + 1) * size], make(step, size * count)))
-
-
-@dataclasses.dataclass(frozen=True)
-class _Source:
-    fn: Any
-
-    def batch(self, step: int, size: int) -> Any:
-        return self.fn(step, size)
 
 
 def check_batch(batch: Any, p: Plan, step: int) -> None:
@@ -231,8 +175,9 @@ class Setup:
 def setup(config: Any, devices=None) -> Setup:
     p = plan(config, devices)
     mesh = sharding.make_mesh(int(config.train.mesh.data), int(config.train.mesh.fsdp), devices)
-    model = cronus.CronusVLA(p.model_config, p.dtype, remat=config.train.remat_policy if config.train.remat else False,
-                             attention_impl=p.attention, scan_layers=bool(config.train.scan_layers))
+    model = cronus.CronusVLA(p.model_config, Implementation(
+        p.dtype, remat=config.train.remat_policy if config.train.remat else False, attention=p.attention,
+        scan_layers=bool(config.train.scan_layers), split_projection_rows=int(config.train.split_projection_rows) or None))
     tx, schedule = optim.make_optimizer(config.optim, p.steps, cronus.abstract_params(model))
     ema_decay = config.optim.ema_decay
     make_state = functools.partial(init_state, model, tx, int(config.seed), ema_decay is not None)
@@ -265,7 +210,8 @@ def train(config: Any, workdir: str | Path, source: BatchSource | None = None, p
 def _train(config: Any, workdir: Path, source: BatchSource | None, progress: bool, preempt: "_Preemption") -> dict:
     s = setup(config)
     p, mesh = s.plan, s.mesh
-    source = make_source(config, p) if source is None else source  # its data.* checks run before anything is written
+    if source is None:  # its data.* checks run before anything is written
+        source = make_source(config.data, p.stage, p.model_config, jax.process_index(), jax.process_count())
     workdir.mkdir(parents=True, exist_ok=True)
     mgr = checkpoint.manager(workdir, int(config.train.keep_last), config.train.keep_every)
     if mgr.latest_step() is not None:

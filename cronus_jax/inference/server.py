@@ -1,9 +1,9 @@
 """A policy server on localhost: msgpack over HTTP, one history per client, a JSON health check and the timing in
 each reply.
 
-    python -m cronus_jax.serve --bundle bundle/ --port 8765
-    python -m cronus_jax.serve --bundle libero_bundle/ --execution chunk --chunk_steps 8 --crop_area 0.9
-    python -m cronus_jax.serve --bundle bundle/ --max_clients 16 --client_idle_s 300
+    python -m cronus_jax.inference.server --bundle bundle/ --port 8765
+    python -m cronus_jax.inference.server --bundle libero_bundle/ --execution chunk --chunk_steps 8 --crop_area 0.9
+    python -m cronus_jax.inference.server --bundle bundle/ --max_clients 16 --client_idle_s 300
 
 The inference flags are eval.py's (DDIM steps, guidance, ensemble or chunk execution, centre crop), so a
 served policy acts as it was evaluated. The returned action is unnormalised, its gripper in the dataset
@@ -31,7 +31,6 @@ one at a time on the accelerator. `PolicyClient` is the matching client.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import dataclasses
 import http.client
@@ -131,7 +130,7 @@ class Clients:
 
 
 def make_handler(policy, info: dict[str, Any], clients: Clients):
-    from cronus_jax.policy import episode_nbytes  # here: the entry point sets JAX's flags before JAX is imported
+    from cronus_jax.inference.policy import episode_nbytes  # here: the entry point sets JAX's flags before JAX is imported
 
     step_lock = threading.Lock()  # one step at a time on the accelerator
     client_state_bytes = episode_nbytes(policy.new_episode(1))
@@ -249,63 +248,56 @@ class PolicyClient:
         return np.asarray(reply["action"]), reply["timing_ms"]
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cronus_jax.serve", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--bundle", required=True)
-    parser.add_argument("--port", type=int, default=8765)
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--sample_steps", type=int, default=10, help="DDIM steps")
-    parser.add_argument("--guidance_scale", type=float, default=1.5, help="classifier-free guidance scale")
-    parser.add_argument("--release_guidance", action="store_true",
-                        help="guide only the first action_dim chunk steps, as the official release")
-    parser.add_argument("--execution", default="ensemble", help="'ensemble' (adaptive) or 'chunk' (LIBERO)")
-    parser.add_argument("--horizon", type=int, default=7, help="ensemble horizon (Google robot: 2)")
-    parser.add_argument("--chunk_steps", type=int, default=8, help="actions executed per chunk with --execution chunk")
-    parser.add_argument("--crop_area", type=float, default=1.0,
-                        help="centre-crop each frame to this fraction of its area first (LIBERO-style: 0.9)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the diffusion noise")
-    parser.add_argument("--unnorm_key", default=None,
-                        help="the dataset whose statistics unnormalise the actions; needed where the bundle holds "
-                             "several")
-    parser.add_argument("--max_clients", type=int, default=MAX_CLIENTS,
-                        help="clients whose histories are held; past it the least recently used is evicted")
-    parser.add_argument("--client_idle_s", type=float, default=CLIENT_IDLE_S,
-                        help="seconds after its last request that a client's history is evicted")
-    parser.add_argument("--dit_kernels", default="auto",
-                        help="'reduce' (fused products and sums: fewer GPU kernels), 'xla' (batched matmuls), "
-                             "'pallas' (Pallas kernels, NVIDIA GPUs), 'auto' (pallas on a GPU; elsewhere reduce "
-                             "up to batch 8, else xla), or "
-                             "'cudnn' (cuDNN's fused kernel, NVIDIA GPUs): how the DiT's attentions compile")
-    parser.add_argument("--attention", default="auto",
-                        help="the backbone's attention: 'xla', 'cudnn' (cuDNN's fused kernel, NVIDIA GPUs), or 'auto' "
-                             "(cuDNN's on an NVIDIA GPU, else XLA's)")
-    parser.add_argument("--gemms", default="cublaslt",
-                        help="'cublaslt' (every matmul a cuBLASLt call with its epilogue), or 'xla' (Triton GEMMs); "
-                             "NVIDIA GPUs, no effect elsewhere")
-    parser.add_argument("--graphs", default="serial",
-                        help="'serial', or 'concurrent': CUDA-graph kernels ordered only by the buffers they share, so "
-                             "independent ones run at once (NVIDIA GPUs)")
-    args = parser.parse_args(argv)
-    from cronus_jax.policy import InferenceSettings, Policy
+def server_flags() -> Any:
+    """The server's flags: where it listens, its clients' bound, the diffusion seed, and the inference flags that
+    eval.py defines too (`settings.define_flags`)."""
+    from absl import flags
 
-    settings = InferenceSettings(sample_steps=args.sample_steps, guidance_scale=args.guidance_scale,
-                                 release_guidance=args.release_guidance, execution=args.execution,
-                                 horizon=args.horizon, chunk_steps=args.chunk_steps, crop_area=args.crop_area)
+    from cronus_jax.inference.settings import define_flags
+
+    fv = flags.FlagValues()
+    flags.DEFINE_string("bundle", None, "an exported bundle or a converted CronusVLA checkpoint", flag_values=fv)
+    flags.DEFINE_integer("port", 8765, "port on localhost (0: any free one, printed at start)", flag_values=fv)
+    flags.DEFINE_string("host", "127.0.0.1", "localhost only: 127.0.0.1, localhost or ::1", flag_values=fv)
+    flags.DEFINE_integer("seed", 0, "seed of the diffusion noise", flag_values=fv)
+    flags.DEFINE_integer("max_clients", MAX_CLIENTS, "clients whose histories are held; past it the least recently "
+                         "used is evicted", flag_values=fv)
+    flags.DEFINE_float("client_idle_s", CLIENT_IDLE_S, "seconds after its last request that a client's history is "
+                       "evicted", flag_values=fv)
+    define_flags(fv)
+    return fv
+
+
+def main(argv: list[str] | None = None) -> int:
+    from absl import flags
+
+    fv = server_flags()
+    argv = sys.argv[1:] if argv is None else argv
+    if "--help" in argv or "-h" in argv:
+        print(__doc__ + "\n" + fv.get_help())
+        return 0
     try:
-        policy = Policy.load(args.bundle, settings=settings, seed=args.seed, dit_kernels=args.dit_kernels,
-                             attention=args.attention, gemms=args.gemms, graphs=args.graphs,
-                             unnorm_key=args.unnorm_key)
-        server = make_server(policy, args.host, args.port, {"bundle": args.bundle,
-                                                            "image_size": policy.config.image_size,
-                                                            "unnorm_key": policy.unnorm_key,
-                                                            "settings": dataclasses.asdict(policy.settings),
-                                                            "weights_closed_over": policy.closes_over_params},
-                             max_clients=args.max_clients, client_idle_s=args.client_idle_s)
+        fv(["python -m cronus_jax.inference.server", *argv])
+        if not fv.bundle:
+            raise ValueError("--bundle is not set; expected an exported bundle or a converted CronusVLA directory.")
+    except (flags.Error, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from cronus_jax.inference.policy import Policy
+    from cronus_jax.inference.settings import from_flags
+
+    try:
+        policy = Policy.load(fv.bundle, seed=fv.seed, **from_flags(fv).policy_kwargs())
+        server = make_server(policy, fv.host, fv.port, {"bundle": fv.bundle,
+                                                        "image_size": policy.config.image_size,
+                                                        "unnorm_key": policy.unnorm_key,
+                                                        "settings": dataclasses.asdict(policy.settings),
+                                                        "weights_closed_over": policy.closes_over_params},
+                             max_clients=fv.max_clients, client_idle_s=fv.client_idle_s)
     except (FileNotFoundError, ValueError) as e:  # ConfigError (bad settings) is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({"serving": f"http://{args.host}:{server.server_address[1]}"}), flush=True)
+    print(json.dumps({"serving": f"http://{fv.host}:{server.server_address[1]}"}), flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -314,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Before JAX is imported, so that the policy's step closes over its weights (policy.constants_are_hoisted).
+    # Before JAX is imported, so that the policy's step closes over its weights (compile.constants_are_hoisted).
     os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
-    sys.exit(main())
+    from cronus_jax.cli import run_plain
+
+    run_plain(main)
