@@ -29,13 +29,13 @@ import dataclasses
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from absl import flags
 
 from cronus_jax.cli import run
+from cronus_jax.evaluation import rerun
 from cronus_jax.evaluation.sweep import actions_digests, pick_video_runs, plan_runs, trial_records, write_videos
 from cronus_jax.inference.settings import define_flags as define_inference_flags
 from cronus_jax.inference.settings import from_flags as inference_options
@@ -137,41 +137,12 @@ def compare_argv(argv: list[str]) -> list[str]:
     return out
 
 
-def read_record(path: str) -> tuple[dict, list[dict]]:
-    """(the provenance record, the trial rows) of an evaluation's summary.json and the trials.json beside it."""
-    summary_path = Path(path)
-    if not summary_path.is_file():
-        raise ConfigError(f"--rerun={path}: no such file; expected the summary.json that eval.py --out wrote.")
-    if FLAGS.out and Path(FLAGS.out).resolve() == summary_path.parent.resolve():
-        raise ConfigError(f"--out={FLAGS.out} is the record's own directory; expected another one for the rerun.")
-    trials_path = summary_path.parent / "trials.json"
-    try:
-        summary = json.loads(summary_path.read_text())
-    except ValueError as e:
-        raise ConfigError(f"--rerun={path}: {type(e).__name__} reading it; expected the JSON that eval.py --out "
-                          "wrote.") from None
-    if isinstance(summary, dict) and "comparison" in summary:
-        raise ConfigError(f"--rerun={path} is the summary of a --compare; expected its a/summary.json or "
-                          "b/summary.json, the record of one side's evaluation.")
-    if not trials_path.is_file():
-        raise ConfigError(f"--rerun={path}: {trials_path} is missing; expected the trials.json written beside it.")
-    try:
-        record, rows = summary.get("provenance"), json.loads(trials_path.read_text())
-    except (ValueError, AttributeError) as e:
-        raise ConfigError(f"--rerun={path}: {type(e).__name__} reading it or {trials_path.name}; expected the JSON "
-                          "files that eval.py --out wrote.") from None
-    if not isinstance(record, dict) or not isinstance(record.get("flags"), dict):
-        raise ConfigError(f"--rerun={path} holds no provenance record; expected the summary.json that eval.py --out "
-                          "wrote.")
-    return record, rows
-
-
 def apply_record(record: dict) -> None:
     """Set every result flag to the record's value (its checkpoint by absolute path), refusing any given here."""
     given = [name for name in RESULT_FLAGS if FLAGS[name].present]
     if given:
         raise ConfigError(f"--rerun takes every result flag from the record; drop --{', --'.join(given)}.")
-    recorded = record["flags"]
+    recorded = {**rerun.LATER_FLAGS, **record["flags"]}
     missing = [name for name in RESULT_FLAGS if name not in recorded]
     if missing or set(recorded) - set(RESULT_FLAGS):
         raise ConfigError(f"--rerun={FLAGS.rerun}: the record's flags are {', '.join(sorted(recorded))}; expected "
@@ -218,27 +189,6 @@ def batch_size() -> int:
     from cronus_jax.sim import rollout
 
     return FLAGS.batch_size or rollout.default_batch_size(256)
-
-
-def check_params(record: dict, provenance: dict) -> None:
-    """Stop a rerun before it evaluates where the checkpoint's parameters are not those of the record."""
-    if record.get("params_digest") != provenance["params_digest"]:
-        raise ConfigError(f"--rerun={FLAGS.rerun}: the parameters of {FLAGS.checkpoint} have digest "
-                          f"{provenance['params_digest']}, the record's {record.get('params_digest')}; expected the "
-                          "checkpoint the recorded evaluation ran.")
-
-
-def check_rerun(record: dict, recorded_rows: list[dict], rows: list[dict], device: dict) -> None:
-    """Exit with status 1 and one sentence naming the first trial the rerun does not reproduce."""
-    from cronus_jax.evaluation.provenance import first_difference
-
-    difference = first_difference(recorded_rows, rows)
-    if difference is None:
-        print(f"rerun of {FLAGS.rerun}: all {len(rows)} trials match the record (success and actions_digest)")
-        return
-    where = "" if record.get("device") == device else f" (the record ran on {record.get('device')}, this on {device})"
-    print(f"error: --rerun={FLAGS.rerun}: {difference}{where}.", file=sys.stderr)
-    sys.exit(1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,7 +251,7 @@ def evaluate(env_task: Any, checkpoint: str | None, settings: list, request: Any
                                    policy=loaded, checkpoint=checkpoint, unnorm_key_chosen_by=chosen_by,
                                    latency=plan.to_dict())
     if record:
-        check_params(record, provenance)
+        rerun.check_params(record, provenance, FLAGS.rerun, FLAGS.checkpoint)
     extra = None
     if FLAGS.benchmark:
         trials = [robustness.Trial(r["task"], r["setting"], r["episode"]) for r in runs]
@@ -411,7 +361,7 @@ def main(argv: list[str]) -> None:
     if FLAGS.rerun and FLAGS.compare:
         raise ConfigError("--rerun replays one recorded evaluation; drop --compare (a comparison's a/summary.json and "
                           "b/summary.json each rerun one side).")
-    record, recorded_rows = read_record(FLAGS.rerun) if FLAGS.rerun else (None, None)
+    record, recorded_rows = rerun.read_record(FLAGS.rerun, FLAGS.out) if FLAGS.rerun else (None, None)
     if record:
         apply_record(record)
     check_flags()
@@ -433,7 +383,7 @@ def main(argv: list[str]) -> None:
     if FLAGS.out:
         write_evaluation(evaluation, FLAGS.out)
     if record:
-        check_rerun(record, recorded_rows, evaluation.rows(), evaluation.provenance["device"])
+        rerun.check_rerun(record, recorded_rows, evaluation.rows(), evaluation.provenance["device"], FLAGS.rerun)
     print(summary_line(evaluation.records, evaluation.latency_steps))
 
 

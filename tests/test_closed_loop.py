@@ -50,7 +50,7 @@ def _run(out, *extra):
     args = [sys.executable, "-m", "cronus_jax.experiments.closed_loop", "--out", str(out), "--variant", "tiny",
             "--tasks", "carrot_on_plate", "--demos", "2", "--pretrain_steps", "2", "--post_train_steps", "2",
             "--trials_per_task", "1", "--max_steps", "3", "--settings", "clean,full_occlusion:1:1", "--videos", "1",
-            *extra]
+            "--image_size", "56", *extra]  # 4 x 4 patches: the pipeline at its smallest frame, compiled quickly
     done = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=900,
                           env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
     assert done.returncode == 0, done.stderr[-3000:]

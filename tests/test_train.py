@@ -15,7 +15,8 @@ import pytest
 
 from cronus_jax.model.config import ConfigError
 from cronus_jax.train import checkpoint
-from cronus_jax.train.loop import TrainingDiverged, check_batch, initial_state, make_source, plan, setup, train
+from cronus_jax.data import make_source
+from cronus_jax.train.loop import TrainingDiverged, check_batch, initial_state, plan, setup, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = dict(batch_size=2, episodes=4, episode_length=6)
@@ -104,7 +105,7 @@ def test_a_malformed_source_batch_is_named_before_any_step_runs(tmp_path):
 
     config = _config("pretrain", steps=2)
     p = plan(config)
-    good = make_source(config, p).batch(0, p.local_batch)
+    good = make_source(config.data, p.stage, p.model_config).batch(0, p.local_batch)
     check_batch(good, p, 0)  # the shipped source's batches pass
     target = np.asarray(good.target_mask).copy()
     target[0, np.flatnonzero(~target[0, 1:])[0] + 1] = True  # row 0 gets an eighth target

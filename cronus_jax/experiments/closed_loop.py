@@ -250,7 +250,8 @@ def evaluate_policy(name: str, args: argparse.Namespace, step: int | None = None
     tasks = [t for t in args.tasks.split(",") if t] or None
     runs = plan_runs(env, settings, args.trials_per_task, tasks)
     trials = [robustness.Trial(r["task"], r["setting"], r["episode"]) for r in runs]
-    filmed = pick_video_runs(runs, args.videos) if name == "multi_frame" and step is None and args.videos else []
+    # A snapshot films what the final evaluation films but keeps no video: the same program, so it is not compiled again.
+    filmed = pick_video_runs(runs, args.videos) if name == "multi_frame" and args.videos else []
     provenance = provenance_record(suite=args.suite, trial_ids=[t.id for t in trials], seed=args.seed,
                                    flags={**experiment_flags(args), "policy": name, "step": step},
                                    policy=policy, checkpoint=str(Path(args.out) / name),
@@ -266,7 +267,7 @@ def evaluate_policy(name: str, args: argparse.Namespace, step: int | None = None
     log(f"evaluate {name}: {len(runs)} trials in {time.time() - start:.0f} s (compilation included)")
     write_report(trial_records(runs, result, args.seed), out, title=f"{name} on SimplerEnv-OR ({args.suite})",
                  model_name=name, provenance=provenance, actions_digests=actions_digests(result))
-    if filmed:
+    if filmed and step is None:
         write_videos(env, runs, filmed, result["delivered"], str(Path(args.out) / "videos"), f"{name}_")
     return out / "trials.json"
 
@@ -288,42 +289,52 @@ def held_out_demos(args: argparse.Namespace) -> Any:
     return arrays, name
 
 
-def open_loop_error(name: str, args: argparse.Namespace, arrays: Any, dataset: str, rows: int = 256
-                    ) -> dict[str, float]:
-    """A trained policy's sampled chunks against the demonstrations' on `rows` of `arrays`' steps, in the actions
-    normalised by the policy's own statistics, with evaluation's crop and sampler: the mean absolute error of the
-    first action's motion dims and of the whole chunk's, and how often the first gripper command agrees."""
+def open_loop_error(name: str, args: argparse.Namespace, sets: dict[str, Any], dataset: str, rows: int = 256
+                    ) -> dict[str, dict[str, float]]:
+    """A trained policy's sampled chunks against the demonstrations' on `rows` steps of each of `sets` ({name:
+    arrays}), in the actions normalised by the policy's own statistics, with evaluation's crop and sampler -> per set:
+    the mean absolute error of the first action's motion dims and of the whole chunk's, and how often the first
+    gripper command agrees."""
     import jax
     import jax.numpy as jnp
 
     from cronus_jax.data import oxe, resident
     from cronus_jax.evaluation import policy_loop
-    from cronus_jax.model import cronus
     from cronus_jax.inference.frames import model_frames
     from cronus_jax.inference.settings import InferenceSettings
+    from cronus_jax.model import cronus
 
     policy = policy_loop.load_policy(str(Path(args.out) / name), settings=InferenceSettings(
         clip_denoised=args.clip_denoised, crop_area=eval_crop_area(args)))
     config = policy.config
     normalizer = resident.window_normalizer(policy.unnorm_statistics, oxe.standardization(dataset))
-    steps = np.random.default_rng(args.seed).choice(arrays.num_steps, min(rows, arrays.num_steps), replace=False)
-    w = resident.sample_windows(arrays, jnp.asarray(steps), config.num_frames, config.decoder.chunk_length,
-                                normalizer)
-    ids, mask = policy.prompt([arrays.instructions[int(i)] for i in np.asarray(w.instruction)])
-    b, m = w.images.shape[:2]
-    frames = model_frames(w.images.reshape((b * m,) + w.images.shape[2:]), config.image_size,
-                          policy.settings.crop_area).reshape((b, m, config.image_size, config.image_size, 3))
-    chunk = cronus.frame_features(policy.model, policy.params, frames, jnp.asarray(ids), jnp.asarray(mask, bool))
-    keys = jax.random.split(jax.random.key(args.seed), b)
-    sampled = cronus.sample_actions(policy.model, policy.params, chunk, keys,
-                                    **policy.settings.sample_kwargs(config))
-    error = np.abs(np.asarray(sampled, np.float32) - np.asarray(w.actions))
-    real = np.asarray(w.action_pad_mask)
-    opened = lambda g: g > 0.5  # noqa: E731 - the gripper's open state, as the WidowX command reads it
-    return {"first_action_mae": float(error[:, 0, :-1].mean()),
-            "chunk_mae": float(error[..., :-1][real].mean()),
-            "first_gripper_agreement": float(np.mean(opened(np.asarray(sampled)[:, 0, -1])
-                                                     == opened(np.asarray(w.actions)[:, 0, -1])))}
+    sample_kwargs = policy.settings.sample_kwargs(config)
+
+    @jax.jit  # one program for every set, where op-by-op dispatch compiles each operation on its own
+    def sample(params, frames, ids, mask, keys):
+        chunk = cronus.frame_features(policy.model, params, frames, ids, mask)
+        return cronus.sample_actions(policy.model, params, chunk, keys, **sample_kwargs)
+
+    def errors(arrays: Any) -> dict[str, float]:
+        steps = np.random.default_rng(args.seed).choice(arrays.num_steps, min(rows, arrays.num_steps), replace=False)
+        w = resident.sample_windows(arrays, jnp.asarray(steps), config.num_frames, config.decoder.chunk_length,
+                                    normalizer)
+        ids, mask = policy.prompt([arrays.instructions[int(i)] for i in np.asarray(w.instruction)])
+        b, m = w.images.shape[:2]
+        frames = model_frames(w.images.reshape((b * m,) + w.images.shape[2:]), config.image_size,
+                              policy.settings.crop_area).reshape((b, m, config.image_size, config.image_size, 3))
+        keys = jax.random.split(jax.random.key(args.seed), b)
+        sampled = np.asarray(sample(policy.params, frames, jnp.asarray(ids), jnp.asarray(mask, bool), keys),
+                             np.float32)
+        error = np.abs(sampled - np.asarray(w.actions))
+        real = np.asarray(w.action_pad_mask)
+        opened = lambda g: g > 0.5  # noqa: E731 - the gripper's open state, as the WidowX command reads it
+        return {"first_action_mae": float(error[:, 0, :-1].mean()),
+                "chunk_mae": float(error[..., :-1][real].mean()),
+                "first_gripper_agreement": float(np.mean(opened(sampled[:, 0, -1])
+                                                         == opened(np.asarray(w.actions)[:, 0, -1])))}
+
+    return {which: errors(arrays) for which, arrays in sets.items()}
 
 
 def open_loop_errors(args: argparse.Namespace) -> Path:
@@ -337,8 +348,9 @@ def open_loop_errors(args: argparse.Namespace) -> Path:
         return path
     train_arrays = resident.load_arrays(make_demos(args))
     held_out, dataset = held_out_demos(args)
-    errors = {name: {"training": open_loop_error(name, args, train_arrays, dataset),
-                     "held_out": open_loop_error(name, args, held_out, dataset)} for name in POLICIES}
+    rows = min(256, train_arrays.num_steps, held_out.num_steps)  # one shape for both sets: one program a policy
+    sets = {"training": train_arrays, "held_out": held_out}
+    errors = {name: open_loop_error(name, args, sets, dataset, rows) for name in POLICIES}
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(errors, indent=1))
     return path
