@@ -1,6 +1,6 @@
 """The host's cost, per call, of handing a policy's weights to its jitted step: as about a thousand argument buffers,
 or closed over, which JAX then hands to the program as hoisted constants prepared once (what `Policy` does where
-JAX hoists them, `policy.constants_are_hoisted`).
+JAX hoists them, `inference.compile.constants_are_hoisted`).
 
     python bench/dispatch.py --variants tiny qwen05b
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 
-# Read by JAX once, when it is imported (policy.constants_are_hoisted).
+# Read by JAX once, when it is imported (inference.compile.constants_are_hoisted).
 os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
 import argparse  # noqa: E402

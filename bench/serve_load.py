@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-# As `python -m cronus_jax.inference.server`: the policy's step closes over its weights (policy.constants_are_hoisted).
+# As `python -m cronus_jax.inference.server`: the policy's step closes over its weights (inference.compile.constants_are_hoisted).
 os.environ.setdefault("JAX_USE_SIMPLIFIED_JAXPR_CONSTANTS", "1")
 
 import jax  # noqa: E402

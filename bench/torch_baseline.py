@@ -6,7 +6,7 @@ attention, a DiT written here), to be timed in the same call on the same card.
     python bench/torch_baseline.py --train --train_batches 8 16 32 --jax_flops_json train.json --out torch_train.json
     python bench/torch_baseline.py --train --train_checkpointing --train_batches 64 96 --out torch_train_ckpt.json
 
-Inference step (policy.act_step): both ViTs on the current frame (patch tokens of the second-to-last
+Inference step (inference.step.act_step): both ViTs on the current frame (patch tokens of the second-to-last
 block), the fused-GELU projector, the LLM on [first prompt token, 256 patches, rest of the 32-token
 prompt], the last position's hidden state (no LM head), the FIFO of M - 1 past features, modulator + DiT
 under 10 DDIM steps with guidance 1.5 (conditional and unconditional passes batched as 2B), the adaptive
@@ -227,7 +227,7 @@ def ddim_plan(c: CronusConfig, device) -> list[tuple[torch.Tensor, torch.Tensor]
 # ---------------------------------------------------------------------------------------------------- inference
 
 def encode_stage(model: Cronus, images, ids, history, count):
-    """Backbone on the current frame, FIFO chunk (cronus.fifo_chunk's front padding), doubled for guidance."""
+    """Backbone on the current frame, FIFO chunk (step.fifo_chunk's front padding), doubled for guidance."""
     current = model.backbone(images, ids)
     p = history.shape[1]
     first_real = p - count
@@ -251,7 +251,7 @@ def denoise_stage(model: Cronus, x, chunk2, t, coef):
 
 
 def finish_stage(x, current, history, count, chunks, ecount, alpha: float = 0.1):
-    """actions.ensemble_step over the stored chunks, then cronus.fifo_push."""
+    """inference.actions.ensemble_step over the stored chunks, then step.fifo_push."""
     h = chunks.shape[1]
     chunks = torch.cat([x[:, None].float(), chunks[:, :-1]], dim=1)
     ecount = (ecount + 1).clamp(max=h)
