@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from cronus_jax.model.cronus import PostTrainBatch, PretrainBatch
+from cronus_jax.model.cronus import PostTrainBatch, PretrainBatch, action_tokenizer
 from cronus_jax.text import ByteTokenizer, encode_prompt, pad_batch
 
 INSTRUCTIONS = ("push the red block to the green square", "move the red block onto the green square")
@@ -167,8 +167,6 @@ class SyntheticSource:
 
 def source_from_config(data: Any, stage: str, model_config: Any, process_index: int = 0,
                        process_count: int = 1) -> SyntheticSource:
-    from cronus_jax.model.cronus import action_tokenizer
-
     c = model_config
     demos = SyntheticDemos(SyntheticSpec(
         episodes=int(data.episodes), episode_length=int(data.episode_length), image_size=c.image_size,
